@@ -1,0 +1,1 @@
+"""Readers for real dataset formats; each returns shared.geometry Poses."""

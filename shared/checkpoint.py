@@ -1,0 +1,121 @@
+"""Checkpoint format: a directory with a state dict, its ONNX export and a JSON manifest.
+
+```
+<dir>/manifest.json   architecture, model config, input size, preprocessing, scenes, lineage, budget b,
+                      metrics, sha256 and size of every file below
+<dir>/weights.pt      state dict (loads with torch.load(weights_only=True))
+<dir>/model.onnx      optional; one graph per scene is not needed: it exports the first scene's head
+```
+The manifest is written last, so a directory without one is incomplete. `load_checkpoint` verifies the
+sha256 of the weights before handing them to torch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from shared.models.apr import APR, InferenceModel, build_model
+
+FORMAT = "condo-checkpoint/1"
+MANIFEST = "manifest.json"
+WEIGHTS = "weights.pt"
+ONNX = "model.onnx"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, incomplete or does not match its manifest."""
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _fsync_write(path: Path, write) -> None:
+    with open(path, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def save_checkpoint(model: APR, out_dir: Path, preprocess_conf: dict[str, Any], *, onnx: bool = True,
+                    **manifest_fields: Any) -> dict[str, Any]:
+    """Write weights (+ ONNX), then the manifest; every file is fsynced. Returns the manifest."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    _fsync_write(out_dir / WEIGHTS, lambda f: torch.save(state, f))
+    files = {WEIGHTS: out_dir / WEIGHTS}
+    if onnx:
+        export_onnx(model, out_dir / ONNX, preprocess_conf)
+        files[ONNX] = out_dir / ONNX
+    manifest = {
+        "format": FORMAT,
+        "model": model.config(),
+        "arch": model.arch,
+        "scenes": model.scenes,
+        "input": {"width": int(preprocess_conf["width"]), "height": int(preprocess_conf["height"])},
+        "preprocess": dict(preprocess_conf),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "files": {name: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for name, p in files.items()},
+        "weights_sha256": sha256_file(out_dir / WEIGHTS),
+        **manifest_fields,
+    }
+    _fsync_write(out_dir / MANIFEST, lambda f: f.write(json.dumps(manifest, indent=2).encode()))
+    return manifest
+
+
+def read_manifest(ckpt_dir: Path) -> dict[str, Any]:
+    path = Path(ckpt_dir) / MANIFEST
+    if not path.is_file():
+        raise CheckpointError(f"{ckpt_dir} is not a checkpoint: no {MANIFEST}")
+    manifest = json.loads(path.read_text())
+    if manifest.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    return manifest
+
+
+def model_from_manifest(manifest: dict[str, Any]) -> APR:
+    conf = dict(manifest["model"])
+    return build_model(conf.pop("arch"), pretrained=False, **conf)
+
+
+def load_weights(path: Path, expected_sha256: str | None = None) -> dict[str, torch.Tensor]:
+    """A state dict from a file, refused when its sha256 differs from the manifest's."""
+    if expected_sha256 is not None and sha256_file(path) != expected_sha256:
+        raise CheckpointError(f"{path}: sha256 does not match the manifest (corrupt or tampered)")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def load_checkpoint(ckpt_dir: Path) -> tuple[APR, dict[str, Any]]:
+    """(model in eval mode, manifest), after checking the weights against the manifest's sha256."""
+    manifest = read_manifest(ckpt_dir)
+    model = model_from_manifest(manifest)
+    model.load_state_dict(load_weights(Path(ckpt_dir) / WEIGHTS, manifest["weights_sha256"]))
+    return model.eval(), manifest
+
+
+def export_onnx(model: APR, path: Path, preprocess_conf: dict[str, Any], scene: str | None = None) -> None:
+    """One self-contained .onnx file: input ``image`` [B,3,h,w] -> ``t`` [B,3], ``q`` [B,4] (unit, wxyz)."""
+    import warnings
+
+    wrapper = InferenceModel(model, scene).eval()
+    dummy = torch.zeros(1, 3, int(preprocess_conf["height"]), int(preprocess_conf["width"]))
+    was_training = model.training
+    model.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(wrapper, (dummy,), str(path), input_names=["image"], output_names=["t", "q"],
+                          dynamic_axes={"image": {0: "batch"}, "t": {0: "batch"}, "q": {0: "batch"}},
+                          dynamo=False, opset_version=17)
+    model.train(was_training)

@@ -1,0 +1,45 @@
+"""The one image preprocessing used by training, server evaluation and the client.
+
+A model and its inputs must agree byte for byte, so the checkpoint manifest carries this conf and every
+caller goes through `preprocess`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+IMAGENET_MEAN = [0.485 * 255, 0.456 * 255, 0.406 * 255]
+IMAGENET_STD = [0.229 * 255, 0.224 * 255, 0.225 * 255]
+
+default_conf: dict[str, Any] = {
+    "width": 160,  # network input size; about 160x120 keeps CPU inference in a few ms
+    "height": 120,
+    "mean": [127.0, 127.0, 127.0],  # EfficientNet-Lite's (x - 127) / 128
+    "std": [128.0, 128.0, 128.0],
+}
+
+
+def preprocess(image_bgr: np.ndarray, conf: dict[str, Any]) -> np.ndarray:
+    """uint8 HxWx3 BGR (as cv2 decodes) -> float32 3xhxw RGB, resized and normalised."""
+    if image_bgr.ndim == 2:
+        image_bgr = cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
+        raise ValueError(f"expected an HxWx3 image, got shape {image_bgr.shape}")
+    size = (int(conf["width"]), int(conf["height"]))
+    if image_bgr.shape[1::-1] != size:
+        image_bgr = cv2.resize(image_bgr, size, interpolation=cv2.INTER_AREA)
+    rgb = image_bgr[:, :, ::-1].astype(np.float32)
+    rgb -= np.asarray(conf["mean"], dtype=np.float32)
+    rgb /= np.asarray(conf["std"], dtype=np.float32)
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+
+def decode_image(data: bytes) -> np.ndarray:
+    """Encoded JPEG/PNG bytes -> uint8 BGR; raises ValueError on bytes that are not an image."""
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError("bytes are not a decodable image")
+    return image
