@@ -1,0 +1,1 @@
+"""Each module registers its subcommands on the root app with `register(app)`."""
