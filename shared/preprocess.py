@@ -22,8 +22,8 @@ default_conf: dict[str, Any] = {
 }
 
 
-def preprocess(image_bgr: np.ndarray, conf: dict[str, Any]) -> np.ndarray:
-    """uint8 HxWx3 BGR (as cv2 decodes) -> float32 3xhxw RGB, resized and normalised."""
+def resize_for_model(image_bgr: np.ndarray, conf: dict[str, Any]) -> np.ndarray:
+    """uint8 HxWx3 BGR -> uint8 hxwx3 BGR at the network's input size (area interpolation)."""
     if image_bgr.ndim == 2:
         image_bgr = cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
     if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
@@ -31,10 +31,23 @@ def preprocess(image_bgr: np.ndarray, conf: dict[str, Any]) -> np.ndarray:
     size = (int(conf["width"]), int(conf["height"]))
     if image_bgr.shape[1::-1] != size:
         image_bgr = cv2.resize(image_bgr, size, interpolation=cv2.INTER_AREA)
+    return image_bgr
+
+
+def normalize(image_bgr: np.ndarray, conf: dict[str, Any]) -> np.ndarray:
+    """hxwx3 BGR (uint8 or float, already at input size) -> float32 3xhxw RGB, normalised."""
     rgb = image_bgr[:, :, ::-1].astype(np.float32)
     rgb -= np.asarray(conf["mean"], dtype=np.float32)
     rgb /= np.asarray(conf["std"], dtype=np.float32)
     return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+
+def preprocess(image_bgr: np.ndarray, conf: dict[str, Any]) -> np.ndarray:
+    """uint8 HxWx3 BGR (as cv2 decodes) -> float32 3xhxw RGB: what every model input goes through.
+
+    Training splits it in two (resize once, cache, augment, then normalise); nothing else may differ.
+    """
+    return normalize(resize_for_model(image_bgr, conf), conf)
 
 
 def decode_image(data: bytes) -> np.ndarray:

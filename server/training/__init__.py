@@ -1,0 +1,1 @@
+"""Training code: Train-only, evaluation, ConDo update rounds, replay. Never imports the web layer."""

@@ -1,0 +1,69 @@
+"""Reservoir-sampled replay buffer (Vitter's Algorithm R), the paper's bound on stored images.
+
+The first ``capacity`` items fill the store; the i-th item after that (1-based over everything seen)
+draws a uniform slot in [1, i] and replaces it if the slot is within capacity, else is dropped. Every
+item seen so far is then kept with the same probability capacity / seen. The API follows Avalanche's
+storage policies: ``update(items)`` and ``resize(n)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Generic, TypeVar
+
+import numpy as np
+
+T = TypeVar("T")
+
+
+class ReservoirBuffer(Generic[T]):
+    def __init__(self, capacity: int | None = None, fraction: float | None = None, seed: int = 0):
+        """A limit as an absolute count, or as a fraction of all items seen (re-evaluated on update)."""
+        if (capacity is None) == (fraction is None):
+            raise ValueError("give exactly one of capacity or fraction")
+        if capacity is not None and capacity < 0:
+            raise ValueError("capacity must be >= 0")
+        if fraction is not None and not 0 < fraction <= 1:
+            raise ValueError("fraction must be in (0, 1]")
+        self.fraction = fraction
+        self.capacity = capacity if capacity is not None else 0
+        self.items: list[T] = []
+        self.seen = 0
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def update(self, items: Iterable[T]) -> None:
+        items = list(items)
+        if self.fraction is not None:
+            self._update_fraction(items)
+            return
+        for item in items:
+            self.seen += 1
+            if len(self.items) < self.capacity:
+                self.items.append(item)
+                continue
+            slot = int(self.rng.integers(0, self.seen))  # uniform in [0, seen): Algorithm R's alpha - 1
+            if slot < self.capacity:
+                self.items[slot] = item
+
+    def _update_fraction(self, items: list[T]) -> None:
+        """A limit that grows with the stream: the old items already are a uniform fraction of the old
+        stream, so keeping a uniform subset of the new ones of the same fraction keeps the whole uniform."""
+        self.seen += len(items)
+        target = int(round(self.fraction * self.seen))
+        take = min(len(items), max(0, target - len(self.items)))
+        chosen = self.rng.choice(len(items), size=take, replace=False) if take else []
+        self.items.extend(items[i] for i in sorted(chosen))
+        self.capacity = len(self.items)
+
+    def resize(self, capacity: int) -> None:
+        """Shrinking drops a uniform random subset, so the kept items stay a uniform sample."""
+        if capacity < 0:
+            raise ValueError("capacity must be >= 0")
+        self.fraction = None
+        self.capacity = capacity
+        if len(self.items) > capacity:
+            keep = self.rng.choice(len(self.items), size=capacity, replace=False)
+            self.items = [self.items[i] for i in sorted(keep)]

@@ -1,0 +1,109 @@
+"""One ConDo update round: a fixed compute budget spent on labelled and teacher-labelled images.
+
+A round with N newly revealed images runs ``ceil(N * b * multiplier / batch)`` iterations, where ``b`` is
+the initial training's iterations per labelled image (from the manifest). Each batch is drawn uniformly
+from S ∪ Δ (ground truth on S, the teacher's pose on Δ: distillation); the caller passes a replay
+buffer's contents instead when storage is bounded. The model, the learnable loss weights and the
+optimizer state continue from the parent checkpoint.
+
+A round is a pure function of its inputs (parent checkpoint, samples, N, conf, seed) and writes its
+checkpoint to a temporary directory that is renamed into place at the end, so an interrupted round is
+simply run again.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from server.training.samples import Sample
+from server.training.train import merge_conf, position_normalization
+from server.training.trainer import Trainer, lr_at, set_threads
+from shared.checkpoint import load_checkpoint, save_checkpoint
+
+default_conf: dict[str, Any] = {
+    "budget_multiplier": 1.0,  # 1 = the paper's budget; 1/8, 1/100 for the budget sweep
+    "batch_size": None,        # None: the initial training's batch size (the budget assumes it)
+    "lr": 3e-4,                # a restart at the initial 1e-3 costs training-scan accuracy for a while
+    "warmup_iters": 20,
+    "weight_decay": 1e-4,
+    "jitter": 0.3,
+    "seed": 0,
+    "threads": 2,
+    "onnx": True,
+}
+
+
+def round_iterations(num_new: int, budget_b: float, batch_size: int, multiplier: float = 1.0) -> int:
+    """The paper's budget rule: N * b / batch iterations (rounded up; at least one when N > 0)."""
+    if num_new <= 0:
+        return 0
+    return max(1, math.ceil(num_new * budget_b * multiplier / batch_size))
+
+
+def run_round(ckpt_dir: Path, labelled: list[Sample], pool: list[Sample], num_new: int, out_dir: Path,
+              conf: dict[str, Any] | None = None, progress: Callable[[int, int, dict], None] | None = None,
+              **manifest_fields: Any) -> dict[str, Any]:
+    conf = merge_conf(default_conf, conf)
+    set_threads(conf["threads"])
+    model, parent = load_checkpoint(ckpt_dir)
+    batch = conf["batch_size"] or parent["batch_size"]
+    iterations = round_iterations(num_new, parent["budget_b"], batch, conf["budget_multiplier"])
+    data = list(labelled) + list(pool)
+    if not data:
+        raise ValueError("a round needs labelled or teacher-labelled samples")
+
+    train_conf = {**parent.get("train_conf", {}), **conf}
+    new_scenes = [s for s in dict.fromkeys(x.scene for x in data) if s not in model.scenes]
+    if new_scenes and model.arch == "posenet":
+        raise ValueError(f"samples of scenes {new_scenes} unknown to this {model.arch} model")
+    trainer = Trainer(model, parent["preprocess"], train_conf)
+    trainer.load_state(ckpt_dir)
+    for scene in new_scenes:  # a new scene adds a head, normalised on its own labelled samples
+        model.add_scene(scene)
+        mean, scale = position_normalization([x for x in data if x.source == "gt"] or data, scene)
+        model.set_position_normalization(scene, mean, scale)
+        trainer.add_scene_head(scene)
+    model.to(memory_format=torch.channels_last)
+
+    torch.manual_seed(conf["seed"])
+    rng = np.random.default_rng(conf["seed"])
+    started, losses = time.time(), []
+    for it in range(iterations):
+        idx = rng.integers(0, len(data), size=batch)  # uniform over S ∪ Δ
+        stats = trainer.step([data[i] for i in idx], lr_at(it, iterations, conf["lr"], conf["warmup_iters"]))
+        losses.append(stats["loss"])
+        if progress:
+            progress(it + 1, iterations, stats)
+
+    out_dir = Path(out_dir)
+    tmp = out_dir.with_name(out_dir.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    manifest = save_checkpoint(
+        model.eval(), tmp, parent["preprocess"], onnx=conf["onnx"],
+        parent_sha256=parent["weights_sha256"],
+        parent_version=parent.get("version"),
+        iterations=iterations,
+        batch_size=batch,
+        budget_b=parent["budget_b"],
+        num_labelled=parent.get("num_labelled"),
+        round={"num_new": num_new, "num_samples": len(data),
+               "num_teacher": sum(x.source == "teacher" for x in data),
+               "iterations": iterations, "budget_multiplier": conf["budget_multiplier"],
+               "loss_first": float(np.mean(losses[:20])) if losses else None,
+               "loss_last": float(np.mean(losses[-20:])) if losses else None,
+               "seconds": round(time.time() - started, 1), "new_scenes": new_scenes},
+        train_conf={k: v for k, v in train_conf.items() if k != "preprocess"},
+        **manifest_fields,
+    )
+    trainer.save_state(tmp)
+    shutil.rmtree(out_dir, ignore_errors=True)
+    tmp.rename(out_dir)
+    return {"iterations": iterations, "loss": manifest["round"]["loss_last"], "manifest": manifest}
