@@ -1,0 +1,97 @@
+"""`condo train` and `condo eval`: Train-only training and the paper's evaluation protocol."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from condo.commands.errors import fail
+from condo.commands.progress import console, progress_bar
+
+
+def load_dataset_or_fail(data_dir: Path):
+    from server.data.scans import DatasetError, load_dataset
+
+    try:
+        return load_dataset(data_dir)
+    except (DatasetError, FileNotFoundError) as e:
+        fail(str(e))
+
+
+def train(
+    data_dir: Path = typer.Argument(..., help="dataset (7-Scenes layout, with or without condo.json)"),
+    arch: str = typer.Option("posenet", help="posenet | posetransformer"),
+    out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
+    backbone: str = typer.Option("small", help="small (from scratch) | lite0 (ImageNet) | auto"),
+    scene: str = typer.Option(None, help="scene of a multi-scene dataset (default: the first)"),
+    max_iters: int = typer.Option(4000, help="hard iteration cap; early stopping usually ends sooner"),
+    batch_size: int = typer.Option(32),
+    seed: int = typer.Option(0),
+    as_json: bool = typer.Option(False, "--json", help="print the manifest as JSON"),
+) -> None:
+    """Train a Train-only APR on the training scans until the validation error stops improving."""
+    from shared.models.apr import ARCHS
+    from shared.models.backbones import BACKBONES
+
+    if arch not in ARCHS:
+        fail(f"unknown arch {arch!r}; choose one of {', '.join(ARCHS)}")
+    if backbone not in [*BACKBONES, "auto"]:
+        fail(f"unknown backbone {backbone!r}; choose one of {', '.join([*BACKBONES, 'auto'])}")
+    if max_iters < 1:
+        fail("--max-iters must be at least 1")
+    dataset = load_dataset_or_fail(data_dir)
+    if scene is not None and scene not in dataset.scenes:
+        fail(f"no scene {scene!r} in {data_dir}; scenes are {dataset.scenes}")
+    from server.training.train import train_model
+
+    conf = {"max_iters": max_iters, "backbone": backbone, "scene": scene, "batch_size": batch_size, "seed": seed}
+    with progress_bar(f"train {arch}", max_iters, enabled=not as_json) as update:
+        manifest = train_model(dataset, arch, out, conf, progress=update)
+    if as_json:
+        typer.echo(json.dumps(manifest, indent=2))
+    else:
+        v = manifest["metrics"]["validation"]
+        console.print(f"wrote {out}: {manifest['iterations']} iterations to converge, b = "
+                      f"{manifest['budget_b']:.1f}, validation median {v.get('median_m', float('nan')):.3f} m")
+
+
+def error_table(title: str, rows: dict[str, dict]) -> Table:
+    table = Table(title=title)
+    for col in ("", "median m", "median °", "mean m", "mean °", "n"):
+        table.add_column(col, justify="right" if col else "left")
+    for name, e in rows.items():
+        table.add_row(name, f"{e['median_m']:.3f}", f"{e['median_deg']:.2f}", f"{e['mean_m']:.3f}",
+                      f"{e['mean_deg']:.2f}", str(e.get("n", "")))
+    return table
+
+
+def evaluate(
+    ckpt_dir: Path = typer.Argument(..., help="checkpoint directory"),
+    data_dir: Path = typer.Argument(..., help="dataset"),
+    seed: int = typer.Option(0, help="the held-out protocol's seed"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Held-out error per scan and pooled over training and over inference scans."""
+    from server.training.evaluate import evaluate_dataset
+    from shared.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        model, manifest = load_checkpoint(ckpt_dir)
+    except (CheckpointError, FileNotFoundError) as e:
+        fail(str(e))
+    dataset = load_dataset_or_fail(data_dir)
+    result = evaluate_dataset(model, dataset, manifest["preprocess"], split_seed=seed)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    rows = {f"{n} ({s['role']})": s for n, s in result["scans"].items()}
+    rows.update({"training scans": result["train"], "inference scans": result["inference"]})
+    console.print(error_table(f"held-out error of {ckpt_dir}", rows))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+    app.command("eval")(evaluate)
