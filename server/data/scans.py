@@ -3,7 +3,8 @@
 A dataset is a list of **scans** (one trajectory each, with its own conditions) of one or more scenes;
 each scan has a **role**: ``train`` (labelled, S) or ``inference`` (revealed later, unlabelled to ConDo).
 `load_dataset` reads a directory in the 7-Scenes layout; a ``condo.json`` beside it (written by
-``condo synth``) adds intrinsics, scan roles and conditions, and several scenes.
+``condo synth``) adds intrinsics, scan roles and conditions, and several scenes. Cambridge Landmarks, COLMAP
+models and 4Seasons recordings are detected and read by `server.data.loaders`.
 """
 
 from __future__ import annotations
@@ -143,17 +144,50 @@ def split_validation(frames: list[Frame], seed: int = 0) -> tuple[list[Frame], l
 
 # --- reading ---------------------------------------------------------------------------------------
 
-def load_dataset(root: Path, sevenscenes_focal: float = 525.0) -> Dataset:
-    """A directory in the 7-Scenes layout, with or without condo.json."""
+def detect_format(root: Path) -> str:
+    """Which reader a directory needs: condo, 7scenes, cambridge, colmap or 4seasons."""
+    root = Path(root)
+    if (root / "condo.json").is_file():
+        return "condo"
+    if (root / "TrainSplit.txt").is_file():
+        return "7scenes"
+    if (root / "dataset_train.txt").is_file():
+        return "cambridge"
+    from server.data.loaders.colmap import find_model_dir
+    from server.data.loaders.fourseasons import find_recordings
+
+    if find_model_dir(root) is not None:
+        return "colmap"
+    if find_recordings(root):
+        return "4seasons"
+    raise DatasetError(f"{root}: not a known dataset: no condo.json, TrainSplit.txt (7-Scenes), "
+                       "dataset_train.txt (Cambridge), COLMAP cameras.*+images.* (also under sparse/0) "
+                       "or GNSSPoses.txt (4Seasons)")
+
+
+def load_dataset(root: Path, sevenscenes_focal: float = 525.0, conf: dict[str, Any] | None = None) -> Dataset:
+    """A dataset directory in any format `detect_format` knows; conf goes to that format's loader."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"{root} is not a directory")
-    meta_path = root / "condo.json"
-    if meta_path.is_file():
-        return _load_condo(root, json.loads(meta_path.read_text()))
-    from server.data.loaders.sevenscenes import load_sevenscenes
+    fmt = detect_format(root)
+    if fmt == "condo":
+        return _load_condo(root, json.loads((root / "condo.json").read_text()))
+    if fmt == "7scenes":
+        from server.data.loaders.sevenscenes import load_sevenscenes
 
-    return load_sevenscenes(root, focal=sevenscenes_focal)
+        return load_sevenscenes(root, focal=sevenscenes_focal)
+    if fmt == "cambridge":
+        from server.data.loaders.cambridge import load_cambridge
+
+        return load_cambridge(root, conf)
+    if fmt == "colmap":
+        from server.data.loaders.colmap import load_colmap
+
+        return load_colmap(root, conf)
+    from server.data.loaders.fourseasons import load_fourseasons
+
+    return load_fourseasons(root, conf)
 
 
 def read_scan_frames(scan_dir: Path, scan: str, scene: str) -> list[Frame]:
