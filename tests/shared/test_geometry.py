@@ -1,5 +1,6 @@
 """The pose convention: every adapter round-trips, and agrees with the library that defines the other side."""
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -168,3 +169,17 @@ def test_projection_agrees_with_pycolmap():
     cam_from_world = pose.to_colmap()
     expected = camera.img_from_cam(np.array([cam_from_world * p for p in points_world]))
     np.testing.assert_allclose(uv, expected, atol=1e-6)
+
+
+def test_opencv_solvepnp_result_reads_as_world_to_camera():
+    pose = random_poses(1)[0]
+    K = camera_matrix(300, 300, 160, 120)
+    rng = np.random.default_rng(2)
+    points_cam = np.column_stack([rng.uniform(-1, 1, (12, 2)), rng.uniform(2, 6, 12)])
+    points_world = points_cam @ pose.R_wc.T + pose.t
+    uv, _ = project(pose, K, points_world)
+    ok, rvec, tvec = cv2.solvePnP(points_world, uv, K, None, flags=cv2.SOLVEPNP_ITERATIVE)
+    assert ok
+    q_cw = Rotation.from_rotvec(rvec.ravel()).as_quat(scalar_first=True)
+    recovered = Pose.from_world_to_cam(q_cw, tvec.ravel())
+    assert position_error(recovered, pose) < 1e-6 and rotation_error_deg(recovered, pose) < 1e-6
