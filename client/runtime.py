@@ -1,0 +1,127 @@
+"""Inference backends: ONNX Runtime when it is installed (2-4x faster on CPU), torch otherwise.
+
+Both take a preprocessed float32 batch [B,3,h,w] and return numpy (t [B,3] metres, q [B,4] unit wxyz,
+w >= 0, camera-to-world), the convention of shared.geometry. They agree to within 1e-4.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "backend": "auto",  # "auto" (onnx if onnxruntime is importable and the checkpoint has model.onnx), "onnx", "torch"
+    "threads": 1,  # intra-op threads of the ONNX Runtime session; 1 keeps localize() off the app's cores
+    "torch_threads": None,  # torch.set_num_threads is process-wide: set it only when asked
+}
+
+BACKENDS = ("auto", "onnx", "torch")
+
+
+class ModelLoadError(RuntimeError):
+    """A model could not be loaded by the requested backend."""
+
+
+class Runtime(Protocol):
+    backend: str
+
+    def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def onnxruntime_available() -> bool:
+    return importlib.util.find_spec("onnxruntime") is not None
+
+
+class OnnxRuntime:
+    """An ORT session over the checkpoint's model.onnx; `InferenceSession.run` is thread-safe."""
+
+    backend = "onnx"
+
+    def __init__(self, onnx_path: Path, threads: int = 1):
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = int(threads)
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+        except Exception as e:  # ORT raises its own exception types for a bad graph
+            raise ModelLoadError(f"{onnx_path}: ONNX Runtime cannot load it: {e}") from e
+
+    def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t, q = self.session.run(["t", "q"], {"image": np.ascontiguousarray(images, dtype=np.float32)})
+        return t, q
+
+
+class TorchRuntime:
+    """The checkpoint's weights in the shared model definition, eval mode, no autograd."""
+
+    backend = "torch"
+
+    def __init__(self, manifest: dict[str, Any], weights_path: Path, expected_sha256: str | None,
+                 scene: str | None, torch_threads: int | None = None):
+        import torch
+
+        from shared.checkpoint import load_weights, model_from_manifest
+        from shared.models.apr import InferenceModel
+
+        if torch_threads:
+            torch.set_num_threads(int(torch_threads))
+        model = model_from_manifest(manifest)
+        model.load_state_dict(load_weights(weights_path, expected_sha256))
+        self.model = InferenceModel(model.eval(), scene).eval()
+        self._torch = torch
+
+    def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with self._torch.inference_mode():
+            t, q = self.model(self._torch.from_numpy(np.ascontiguousarray(images, dtype=np.float32)))
+        return t.numpy(), q.numpy()
+
+
+def head_for_scene(manifest: dict[str, Any], scene: str | None) -> str | None:
+    """The model head to use for `scene`: its own when the model has one, else the only head."""
+    scenes = list(manifest.get("scenes") or manifest["model"].get("scenes") or [])
+    if scene in scenes:
+        return scene
+    if len(scenes) == 1:
+        return scenes[0]
+    raise ValueError(f"model has heads for scenes {scenes} but not for {scene!r}")
+
+
+def load_runtime(model_dir: Path, manifest: dict[str, Any], scene: str | None = None,
+                 conf: dict[str, Any] | None = None) -> Runtime:
+    """A backend for the checkpoint files in `model_dir` (already sha256-verified by the caller for ONNX).
+
+    ONNX exports hold the first scene's head only, so another scene's head runs on torch.
+    """
+    conf = {**default_conf, **(conf or {})}
+    backend = conf["backend"]
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {BACKENDS}")
+    model_dir = Path(model_dir)
+    head = head_for_scene(manifest, scene)
+    onnx_path = model_dir / "model.onnx"
+    onnx_head_ok = head == list(manifest["scenes"])[0]
+    if backend == "onnx":
+        if not onnxruntime_available():
+            raise ModelLoadError("backend 'onnx' asked for but onnxruntime is not installed")
+        if not onnx_path.is_file():
+            raise ModelLoadError(f"backend 'onnx' asked for but {model_dir} has no model.onnx")
+        if not onnx_head_ok:
+            raise ModelLoadError(f"model.onnx holds the head of scene {manifest['scenes'][0]!r}, not {head!r}")
+        return OnnxRuntime(onnx_path, conf["threads"])
+    if backend == "auto" and onnxruntime_available() and onnx_path.is_file() and onnx_head_ok:
+        try:
+            return OnnxRuntime(onnx_path, conf["threads"])
+        except ModelLoadError as e:
+            logger.warning("%s; falling back to torch", e)
+    expected = (manifest.get("files", {}).get("weights.pt") or {}).get("sha256") or manifest.get("weights_sha256")
+    return TorchRuntime(manifest, model_dir / "weights.pt", expected, head, conf["torch_threads"])
