@@ -89,8 +89,8 @@ def _task(args) -> int:
 
 
 def write_pose(path: Path, c2w: np.ndarray) -> None:
-    """7-Scenes pose file: 4 rows of 4 floats, camera-to-world, metres."""
-    path.write_text("".join(" ".join(f"{x:.9e}" for x in row) + "\n" for row in c2w))
+    """7-Scenes pose file: 4 rows of 4 floats, camera-to-world, metres (17 digits: exact round trip)."""
+    path.write_text("".join(" ".join(f"{x:.17g}" for x in row) + "\n" for row in c2w))
 
 
 def generate(preset: str, out_dir: Path, seed: int = 0, progress: Callable[[int, int], None] | None = None,
@@ -109,7 +109,7 @@ def generate(preset: str, out_dir: Path, seed: int = 0, progress: Callable[[int,
     intr = dict(INTRINSICS)
     scans_json, tasks, centres = [], [], {n: [] for n in worlds}
     seq_count = {n: 0 for n in worlds}
-    splits = {n: {"train": [], "test": []} for n in worlds}
+    splits = {n: {"train": [], "inference": []} for n in worlds}  # roles as server.data.scans.ROLES
     for scan_idx, (scene, sc) in enumerate(spec["scans"]):
         seq_count[scene] += 1
         k = seq_count[scene]
@@ -131,7 +131,7 @@ def generate(preset: str, out_dir: Path, seed: int = 0, progress: Callable[[int,
     for scene in worlds:
         base = out_dir / scene if multi else out_dir
         (base / "TrainSplit.txt").write_text("".join(s + "\n" for s in splits[scene]["train"]))
-        (base / "TestSplit.txt").write_text("".join(s + "\n" for s in splits[scene]["test"]))
+        (base / "TestSplit.txt").write_text("".join(s + "\n" for s in splits[scene]["inference"]))
     total = len(tasks)
     old = os.environ.get("OPENBLAS_NUM_THREADS")
     os.environ["OPENBLAS_NUM_THREADS"] = "1"  # inherited by spawned workers before numpy loads

@@ -106,7 +106,7 @@ def draw_graffiti(img: np.ndarray, rng: np.random.Generator, x0: int, y0: int, x
 
 def _base_wall(rng: np.random.Generator, h: int, w: int, texel: float) -> np.ndarray:
     """Brick, plaster or concrete base with large stains (per-texture seeded)."""
-    col = np.array(_jitter(rng, PALETTE_WALL[int(rng.integers(len(PALETTE_WALL)))], 20), np.float32)
+    col = np.array(_jitter(rng, PALETTE_WALL[int(rng.integers(len(PALETTE_WALL)))][::-1], 20), np.float32)  # RGB->BGR
     kind = int(rng.integers(3))
     n = value_noise(rng, h, w, (3, 12, max(8, w // 6)), (0.4, 0.35, 0.25))
     img = col[None, None, :] * (0.75 + 0.5 * n[..., None])

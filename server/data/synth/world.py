@@ -61,8 +61,14 @@ def scene_rng(seed: int, name: str, *extra: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(name.encode()), *[int(e) for e in extra]])
 
 
-def make_plane(origin, eu, ev, width, height, albedo, texel, aux=None, **kw) -> Plane:
-    """Plane with mip pyramids built from uint8 textures."""
+def make_plane(origin, eu, ev, width, height, albedo, texel, aux=None, mirror=False, **kw) -> Plane:
+    """Plane with mip pyramids built from uint8 textures.
+
+    mirror=True flips the texture left-right: seen from the side ``eu x ev`` points to, eu runs
+    right-to-left, so drawn text would read mirrored otherwise."""
+    if mirror:
+        albedo = np.ascontiguousarray(albedo[:, ::-1])
+        aux = np.ascontiguousarray(aux[:, ::-1]) if aux is not None else None
     return Plane(np.asarray(origin, float), np.asarray(eu, float), np.asarray(ev, float), float(width),
                  float(height), float(texel), tx.build_mips(albedo),
                  tx.build_mips(aux) if aux is not None else None, **kw)
@@ -81,7 +87,7 @@ def facade_plane(p0, p1, height, rng, kind="facade", tag="", texel=None) -> Plan
     conf = {"texel_m": texel} if texel else None
     alb, aux, t = tx.facade_texture(rng, width, height, conf)
     origin = np.array([p0[0], p0[1], height])
-    pl = make_plane(origin, eu, ev, width, height, alb, t, aux, kind=kind, tag=tag)
+    pl = make_plane(origin, eu, ev, width, height, alb, t, aux, mirror=True, kind=kind, tag=tag)
     # normal = eu x ev must face the street (left side); flip eu direction if needed
     return pl
 
@@ -105,7 +111,7 @@ def box_planes(center, size, yaw, rng, base=None, kind="box", tag="") -> list[Pl
         origin = a + np.array([0, 0, sz])
         alb = tx.box_texture(rng, w, sz, base)
         # outward normal: eu x ev with ev=-z gives outward for counter-clockwise corners
-        planes.append(make_plane(origin, eu, [0, 0, -1.0], w, sz, alb, 0.03, kind=kind, tag=tag))
+        planes.append(make_plane(origin, eu, [0, 0, -1.0], w, sz, alb, 0.03, mirror=True, kind=kind, tag=tag))
     top = tx.box_texture(rng, sx, sy, base)
     planes.append(make_plane(corners[0] + np.array([0, 0, sz]), ax, ay, sx, sy, top, 0.03, kind=kind, tag=tag))
     return planes
@@ -212,8 +218,9 @@ def build_block(name: str, seed: int, conf: dict | None = None) -> World:
 
     ext = (-ox - 0.5, -oy - 0.5, ox + 0.5, oy + 0.5)
     galb, gt = tx.ground_texture(rng, ext, road_mask, lanes)
-    planes.append(make_plane([ext[0], ext[1], 0.0], [1.0, 0, 0], [0, 1.0, 0], ext[2] - ext[0], ext[3] - ext[1],
-                             galb, gt, kind="ground", casts_shadow=False))
+    # seen from above, +y runs up the image: row 0 at ymax (ev = -y) keeps road text readable
+    planes.append(make_plane([ext[0], ext[3], 0.0], [1.0, 0, 0], [0, -1.0, 0], ext[2] - ext[0], ext[3] - ext[1],
+                             np.ascontiguousarray(galb[::-1]), gt, kind="ground", casts_shadow=False))
     # street furniture on the pavement: kiosks, planters, bus shelter boxes
     for _ in range(c["furniture"]):
         side = int(rng.integers(4))
@@ -246,7 +253,7 @@ def _billboard(rng, p0, p1, z0, h, tag) -> Plane:
         tx.draw_poster(img, rng, x0, y0, x0 + W // 2, y0 + H // 2)
     tx.draw_graffiti(img, rng, 0, 0, W - 1, H - 1)
     return make_plane([p0[0], p0[1], z0 + h], [d[0] / w, d[1] / w, 0], [0, 0, -1.0], w, h, img, t,
-                      kind="construction", tag=tag)
+                      mirror=True, kind="construction", tag=tag)
 
 
 def build_room(name: str, seed: int, conf: dict | None = None) -> World:
@@ -264,7 +271,7 @@ def build_room(name: str, seed: int, conf: dict | None = None) -> World:
         w = float(np.linalg.norm(d))
         alb, aux, t = tx.room_wall_texture(rng, w, sz)
         planes.append(make_plane([a[0], a[1], sz], [d[0] / w, d[1] / w, 0], [0, 0, -1.0], w, sz, alb, t, aux,
-                                 kind="wall", casts_shadow=False))
+                                 mirror=True, kind="wall", casts_shadow=False))
     falb, faux, ft = tx.floor_texture(rng, sx, sy)
     planes.append(make_plane([-hx, -hy, 0.0], [1.0, 0, 0], [0, 1.0, 0], sx, sy, falb, ft, faux, kind="ground",
                              casts_shadow=False))
