@@ -111,6 +111,8 @@ def heldout_mask(num_frames: int, scan_name: str, seed: int = 0, salt: str = "he
 
     Seeded by (seed, scan name, salt), so every component that evaluates picks the same frames.
     """
+    if num_frames == 0:
+        return np.zeros(0, dtype=bool)
     chunk = max(1, min(CHUNK, num_frames // 8))
     num_chunks = math.ceil(num_frames / chunk)
     held = max(1, round(num_chunks * HELDOUT_FRACTION))

@@ -40,6 +40,10 @@ def test_short_scan_uses_chunks_of_one_eighth():
     assert runs(mask) in [[(start, 8)] for start in range(0, 64, 8)]
 
 
+def test_empty_scan_holds_nothing_out():
+    assert split_scan(make_scan("seq-01", 0)) == ([], [])
+
+
 def test_same_seed_and_scan_give_the_same_frames():
     np.testing.assert_array_equal(heldout_mask(512, "seq-01", seed=3), heldout_mask(512, "seq-01", seed=3))
 
