@@ -203,11 +203,16 @@ def shade(world: World, planes: list[Plane], c2w: np.ndarray, intr: dict, L: dic
                     continue
                 Pi = P[idx]
                 tt = ((q.origin - Pi) @ qn) / den
+                front = tt > 0  # only points behind q as seen from the sun can be shadowed by it
+                if not front.any():
+                    continue
+                sub = idx[front]
+                Pi, tt = Pi[front], tt[front]
                 rel = Pi + np.outer(tt, s) - q.origin
                 uu, vv = rel @ q.eu, rel @ q.ev
-                blk = (tt > 0) & (uu >= 0) & (uu <= q.width) & (vv >= 0) & (vv <= q.height)
-                sh[idx[blk]] = 0.0
-                idx = idx[~blk]
+                blk = (uu >= 0) & (uu <= q.width) & (vv >= 0) & (vv <= q.height)
+                sh[sub[blk]] = 0.0
+                idx = np.setdiff1d(idx, sub[blk], assume_unique=True)
         irr = np.asarray(L["ambient"], np.float32)[None] * (0.75 + 0.25 * max(0.0, float(n_eff[2])) + 0.1) \
             + np.asarray(L["sun_color"], np.float32)[None] * (L["sun_intensity"] * lam) * sh[:, None]
         rad = alb * irr
