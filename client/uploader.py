@@ -5,7 +5,8 @@
   a restarted process — is recognised by the server instead of counted twice. The queue is bounded by
   rows and bytes; the oldest rows go first and are counted as ``dropped``.
 * `Uploader` drains it on a background thread, oldest first: 201 deletes the row; 5xx, 408, 429 and
-  network errors back off exponentially with jitter (honouring Retry-After); other 4xx drop the row
+  network errors back off exponentially with jitter (honouring Retry-After), and so does 409 (an earlier
+  try with the same key is still being processed); other 4xx drop the row
   (counted ``rejected``, logged) — except 401/403, which pause sending instead: a token that needs
   renewing must not cost the data. `submit()` hands an image over without touching the disk, so
   `localize()` never waits for an fsync; `put()` persists before it returns.
@@ -291,7 +292,7 @@ class Uploader:
             self.last_error = None
             return None
         detail = f"HTTP {status}: {response.text[:200]}"
-        if status in (408, 429) or status >= 500:
+        if status in (408, 409, 429) or status >= 500:  # 409: the same key is still in flight server-side
             self._transient(item, detail, first=item.attempts == 0)
             return _retry_after(response)
         if status in (401, 403):
