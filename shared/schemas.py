@@ -68,3 +68,84 @@ class ModelVersion(BaseModel):
     metrics: dict[str, Any] = {}
     files: dict[str, FileInfo]
     manifest: dict[str, Any]
+
+
+# --- admin (dashboard and actions) ---------------------------------------------------------------------
+
+class TeacherStats(BaseModel):
+    labelled: int = Field(description="images the teacher has looked at")
+    accepted: int
+    rejected: int
+    acceptance_rate: float | None
+    ms_mean: float | None = Field(description="teacher time per query (ms)")
+    ms_median: float | None
+
+
+class RoundInfo(BaseModel):
+    id: int
+    scene: str
+    state: str = Field(description="running | published | not_published | failed")
+    trigger: str = Field(description="auto | admin")
+    started: str
+    finished: str | None
+    base_version: int
+    num_new: int = Field(description="newly labelled images the round revealed")
+    num_pool: int = Field(description="teacher-labelled images replayed with S")
+    iterations: int | None
+    budget_b: float | None
+    loss: float | None
+    val_before: dict[str, Any] | None = Field(description="validation error of the base version")
+    val_after: dict[str, Any] | None = Field(description="validation error of the round's checkpoint")
+    published: bool
+    version: int | None
+    reason: str = Field(description="why it was (not) published, or the error")
+
+
+class VersionSummary(BaseModel):
+    version: int
+    sha256: str
+    created: str
+    parent: int | None
+    round_id: int | None
+    metrics: dict[str, Any] = {}
+
+
+class SceneDashboard(BaseModel):
+    scene: str
+    published_version: int | None
+    pool: dict[str, int] = Field(description="images by status: pending, labelled, rejected")
+    rejected_reasons: dict[str, int]
+    unused_labels: int = Field(description="accepted labels no round has used yet")
+    teacher: TeacherStats
+    rounds: list[RoundInfo]
+    versions: list[VersionSummary]
+
+
+class WorkerInfo(BaseModel):
+    worker_id: str
+    hostname: str
+    pid: int
+    state: str
+    started: str
+    last_beat: str
+    age_s: float
+    alive: bool
+
+
+class Dashboard(BaseModel):
+    generated: str
+    scenes: list[SceneDashboard]
+    workers: list[WorkerInfo]
+    jobs: dict[str, int] = Field(description="jobs by '<kind>:<state>'")
+    storage_bytes: dict[str, int] = Field(description="images, models, disk_free")
+
+
+class RoundRequest(BaseModel):
+    scene: str
+
+
+class RoundQueued(BaseModel):
+    job_id: int
+    scene: str
+    state: str
+    duplicate: bool = Field(description="a round for this scene was already queued or running")

@@ -1,0 +1,1 @@
+"""The web layer: writes rows and files, never trains and never runs the teacher."""

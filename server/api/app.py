@@ -1,0 +1,83 @@
+"""The FastAPI application: `create_app(settings)`; run with `condo serve` (uvicorn)."""
+
+from __future__ import annotations
+
+import logging
+import os
+
+# decoders refuse absurd images even if a header check were bypassed (read once, when cv2 is imported)
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(1 << 27))
+
+from fastapi import FastAPI  # noqa: E402
+
+from server.api import errors  # noqa: E402
+from server.api.routes import admin, health, images, models  # noqa: E402
+from server.core.config import Settings  # noqa: E402
+from server.core.db import Database, check_at_head  # noqa: E402
+from shared.schemas import API_PREFIX  # noqa: E402
+
+logger = logging.getLogger(__name__)
+
+
+class BodyLimitMiddleware:
+    """Bound every request body: 413 from Content-Length before reading, or as soon as a streamed
+    (chunked) body passes the limit. Starlette's multipart parser does not bound file parts itself."""
+
+    def __init__(self, app, max_bytes: int):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def _reject(self, send, status: int, error: str, detail: str) -> None:
+        body = errors.error_bytes(error, detail)
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None:
+            try:
+                declared = int(length)
+            except ValueError:
+                return await self._reject(send, 400, "bad_request", "Content-Length is not a number")
+            if declared > self.max_bytes:
+                return await self._reject(send, 413, "payload_too_large",
+                                          f"request body of {declared} bytes exceeds {self.max_bytes} bytes")
+        received = 0
+
+        async def limited_receive():
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.max_bytes:
+                    raise errors.BodyTooLarge(self.max_bytes)
+            return message
+
+        await self.app(scope, limited_receive, send)
+
+
+def create_app(settings: Settings | None = None, db: Database | None = None, check_schema: bool = True) -> FastAPI:
+    """The app; refuses (DatabaseNotAtHead) a database whose schema is not at the migrations' head."""
+    settings = settings or Settings()
+    db = db or Database(settings.db_url)
+    if check_schema:
+        check_at_head(db.engine)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    app = FastAPI(title="condo", version="1", description="Continual Domain Expansion: image uploads, "
+                  "published APR model versions, admin dashboard.",
+                  responses=errors.responses(401, 422))
+    app.state.settings, app.state.db = settings, db
+    errors.install(app)
+    app.include_router(images.router, prefix=API_PREFIX, tags=["images"])
+    app.include_router(models.router, prefix=API_PREFIX, tags=["models"])
+    app.include_router(admin.router, prefix=API_PREFIX, tags=["admin"])
+    app.include_router(health.router, tags=["health"])
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    if not settings.client_tokens:
+        logger.warning("CONDO_CLIENT_TOKENS is empty: every client request will get 401")
+    if not settings.admin_token:
+        logger.warning("CONDO_ADMIN_TOKEN is unset: admin routes will refuse everyone")
+    return app

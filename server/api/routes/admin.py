@@ -1,0 +1,64 @@
+"""Admin routes: the dashboard, queueing a round, moving the published alias."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Path, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+
+from server.api.deps import existing_scene, require_admin
+from server.api.errors import ApiError, responses
+from server.core.db import Database
+from server.store import registry, stats
+from server.store.jobs import open_round_job
+from server.store.tables import ROUND_JOB, Job, Scene
+from shared.schemas import Dashboard, ModelVersion, RoundQueued, RoundRequest
+
+router = APIRouter(prefix="/admin")
+
+
+@router.get("/dashboard", response_model=Dashboard, responses=responses(401, 403),
+            summary="Pool, teacher, rounds, versions, workers, storage")
+async def dashboard(request: Request, _: str = Depends(require_admin)):
+    settings = request.app.state.settings
+
+    def build():
+        with request.app.state.db.session() as s:
+            return stats.dashboard(s, settings.data_dir, heartbeat_timeout_s=max(10.0, 3 * settings.poll_s + 5))
+
+    return await run_in_threadpool(build)
+
+
+def _queue_round(db: Database, scene: str) -> RoundQueued:
+    with db.write() as s:
+        if s.get(Scene, scene) is None:
+            raise ApiError(404, "unknown_scene", f"no scene {scene!r}")
+        job = open_round_job(s, scene)
+        duplicate = job is not None
+        if job is None:
+            job = Job(kind=ROUND_JOB, scene=scene, params={"trigger": "admin"})
+            s.add(job)
+            s.flush()
+        return RoundQueued(job_id=job.id, scene=scene, state=job.state, duplicate=duplicate)
+
+
+@router.post("/rounds", status_code=202, response_model=RoundQueued, responses=responses(401, 403, 404, 422),
+             summary="Queue a round now (the worker runs it with the labels it has)")
+async def run_round_now(request: Request, body: RoundRequest, _: str = Depends(require_admin)):
+    queued = await run_in_threadpool(_queue_round, request.app.state.db, body.scene)
+    return JSONResponse(queued.model_dump(), status_code=202)
+
+
+def _promote(db: Database, scene: str, version: int) -> ModelVersion:
+    with db.write() as s:
+        try:
+            return registry.to_wire(registry.promote(s, scene, version))
+        except registry.RegistryError as e:
+            raise ApiError(404, "unknown_version", str(e)) from e
+
+
+@router.post("/scenes/{scene}/models/{version}/promote", response_model=ModelVersion,
+             responses=responses(401, 403, 404, 422), summary="Point `latest` at a version (roll back/forward)")
+async def promote(request: Request, version: int = Path(ge=1), _: str = Depends(require_admin),
+                  scene: Scene = Depends(existing_scene)):
+    return await run_in_threadpool(_promote, request.app.state.db, scene.name, version)

@@ -1,0 +1,197 @@
+"""`POST /v1/scenes/{scene}/images`: accept one image into a scene's pool.
+
+Order of checks: auth -> scene (404) -> media type (415) -> idempotency key in flight (409) -> body
+(413, bounded while it streams) -> metadata and image (422) -> blob (fsynced) -> image row + label job
+(committed, synchronous=FULL) -> 201. Nothing is written before every check passed.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import logging
+
+from fastapi import APIRouter, Depends, Header, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from sqlalchemy import delete, select
+from sqlalchemy.exc import IntegrityError
+from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartException
+
+from server.api import imagecheck
+from server.api.deps import existing_scene, require_client
+from server.api.errors import ApiError, responses
+from server.core.config import Settings
+from server.core.db import Database
+from server.store.blobs import put_blob
+from server.store.tables import LABEL_JOB, IdempotencyKey, Image, Job, Scene, utcnow
+from shared.schemas import IDEMPOTENCY_HEADER, METADATA_HEADER, ImageAccepted, ImageMetadata
+
+logger = logging.getLogger(__name__)
+router = APIRouter()
+
+RAW_TYPES = (imagecheck.JPEG, imagecheck.PNG)
+UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": f"raw JPEG/PNG bytes (metadata in the {METADATA_HEADER} header as ImageMetadata "
+                       "JSON), or multipart/form-data with a file part `image` and a text part `metadata`",
+        "content": {
+            imagecheck.JPEG: {"schema": {"type": "string", "format": "binary"}},
+            imagecheck.PNG: {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {"schema": {
+                "type": "object", "required": ["image"],
+                "properties": {"image": {"type": "string", "format": "binary"},
+                               "metadata": {"type": "string", "description": "ImageMetadata JSON"}}}},
+        },
+    }
+}
+
+
+def _media_type(value: str | None) -> str:
+    return (value or "").split(";", 1)[0].strip().lower()
+
+
+# --- idempotency (draft-ietf-httpapi-idempotency-key-header) ------------------------------------------
+
+def _reserve_key(db: Database, principal: str, key: str, stale_s: float) -> IdempotencyKey | None:
+    """Reserve a key for this request; returns the existing row when the key was used before."""
+    with db.write() as s:
+        row = s.get(IdempotencyKey, (principal, key))
+        if row is None:
+            s.add(IdempotencyKey(principal=principal, key=key))
+            return None
+        if row.state == "in_flight" and utcnow() - row.created_at > dt.timedelta(seconds=stale_s):
+            row.created_at = utcnow()  # its request died without answering: take it over
+            row.fingerprint = None
+            return None
+        s.expunge(row)
+        return row
+
+
+def _drop_key(db: Database, principal: str, key: str) -> None:
+    with db.write() as s:
+        s.execute(delete(IdempotencyKey).where(IdempotencyKey.principal == principal,
+                                               IdempotencyKey.key == key,
+                                               IdempotencyKey.state == "in_flight"))
+
+
+# --- storing -----------------------------------------------------------------------------------------
+
+def _store(db: Database, settings: Settings, scene: Scene, data: bytes, info: imagecheck.ImageInfo,
+           meta: ImageMetadata, idem: tuple[str, str, str] | None) -> ImageAccepted:
+    sha, rel = put_blob(settings.blob_dir, data, info.content_type)
+    meta_json = meta.model_dump(exclude_none=True)
+    for attempt in range(2):
+        try:
+            with db.write() as s:
+                existing = s.scalar(select(Image).where(Image.scene == scene.name, Image.sha256 == sha))
+                if existing is not None:
+                    answer = ImageAccepted(id=existing.id, scene=scene.name, sha256=sha,
+                                           status=existing.status, duplicate=True)
+                else:
+                    image = Image(scene=scene.name, sha256=sha, blob_path=rel, content_type=info.content_type,
+                                  bytes=len(data), width=info.width, height=info.height,
+                                  client_id=meta.client_id, meta=meta_json)
+                    s.add(image)
+                    s.flush()
+                    s.add(Job(kind=LABEL_JOB, scene=scene.name, image_id=image.id))
+                    answer = ImageAccepted(id=image.id, scene=scene.name, sha256=sha, status=image.status,
+                                           duplicate=False)
+                if idem is not None:
+                    row = s.get(IdempotencyKey, idem[:2])
+                    if row is not None:
+                        row.state, row.fingerprint = "done", idem[2]
+                        row.status_code, row.response = 201, answer.model_dump()
+                return answer
+        except IntegrityError:
+            if attempt:  # a concurrent upload of the same bytes won on another backend
+                raise
+    raise AssertionError("unreachable")
+
+
+def _fingerprint(scene: str, data: bytes, meta: ImageMetadata) -> str:
+    digest = hashlib.sha256(scene.encode() + b"\0" + hashlib.sha256(data).digest() + b"\0")
+    digest.update(json.dumps(meta.model_dump(exclude_none=True), sort_keys=True).encode())
+    return digest.hexdigest()
+
+
+async def _read_upload(request: Request, media_type: str, metadata_header: str | None) -> tuple[bytes, str, str | None]:
+    """(bytes, declared image type, metadata JSON) from a raw or a multipart body."""
+    if media_type in RAW_TYPES:
+        return await request.body(), media_type, metadata_header
+    try:
+        form = await request.form(max_files=1, max_fields=1, max_part_size=64 * 1024)
+    except MultiPartException as e:
+        raise ApiError(422, "invalid_multipart", f"malformed multipart body: {e.message}") from e
+    try:
+        part = form.get("image")
+        if not isinstance(part, UploadFile):
+            raise ApiError(422, "missing_image", "multipart upload needs a file part named 'image'")
+        declared = _media_type(part.content_type)
+        if declared not in RAW_TYPES:
+            raise ApiError(415, "unsupported_media_type",
+                           f"image part has type {declared or 'none'}; send image/jpeg or image/png")
+        data = await part.read()
+        metadata = form.get("metadata")
+        if metadata is not None and not isinstance(metadata, str):
+            raise ApiError(422, "invalid_metadata", "the 'metadata' part must be text (ImageMetadata JSON)")
+        return data, declared, metadata if metadata is not None else metadata_header
+    finally:
+        await form.close()
+
+
+@router.post("/scenes/{scene}/images", status_code=201, response_model=ImageAccepted,
+             responses=responses(401, 403, 404, 409, 413, 415, 422), openapi_extra=UPLOAD_BODY,
+             summary="Upload one image (JPEG/PNG) to a scene's pool")
+async def upload_image(request: Request, principal: str = Depends(require_client),
+                       scene: Scene = Depends(existing_scene),
+                       idempotency_key: str | None = Header(None, alias=IDEMPOTENCY_HEADER, max_length=255),
+                       metadata_header: str | None = Header(None, alias=METADATA_HEADER)):
+    settings: Settings = request.app.state.settings
+    db: Database = request.app.state.db
+    media_type = _media_type(request.headers.get("content-type"))
+    if media_type not in (*RAW_TYPES, "multipart/form-data"):
+        raise ApiError(415, "unsupported_media_type",
+                       f"Content-Type {media_type or 'none'}: send image/jpeg, image/png or multipart/form-data")
+
+    previous = None
+    if idempotency_key is not None:
+        previous = await run_in_threadpool(_reserve_key, db, principal, idempotency_key,
+                                           settings.idempotency_stale_s)
+        if previous is not None and previous.state == "in_flight":
+            raise ApiError(409, "idempotency_in_flight",
+                           f"a request with Idempotency-Key {idempotency_key!r} is still being processed")
+    reserved = idempotency_key is not None and previous is None
+    try:
+        data, declared, metadata_json = await _read_upload(request, media_type, metadata_header)
+        try:
+            meta = ImageMetadata.model_validate_json(metadata_json) if metadata_json else ImageMetadata()
+        except ValidationError as e:
+            first = e.errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ())) or "metadata"
+            raise ApiError(422, "invalid_metadata", f"metadata is not valid ImageMetadata JSON: "
+                           f"{where}: {first.get('msg')}") from e
+        fingerprint = _fingerprint(scene.name, data, meta)
+        if previous is not None:
+            if previous.fingerprint != fingerprint:
+                raise ApiError(422, "idempotency_key_reused",
+                               f"Idempotency-Key {idempotency_key!r} was used for a different request")
+            return JSONResponse(previous.response, status_code=previous.status_code or 201)
+        try:
+            info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
+            await run_in_threadpool(imagecheck.decode_check, data, info)
+        except imagecheck.InvalidImage as e:
+            raise ApiError(422, e.error, str(e)) from e
+        idem = (principal, idempotency_key, fingerprint) if reserved else None
+        answer = await run_in_threadpool(_store, db, settings, scene, data, info, meta, idem)
+        reserved = False  # the key row now holds the answer
+        logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene.name, info.content_type,
+                    info.width, info.height, len(data), ", duplicate" if answer.duplicate else "")
+        return JSONResponse(answer.model_dump(), status_code=201)
+    finally:
+        if reserved:
+            await run_in_threadpool(_drop_key, db, principal, idempotency_key)

@@ -1,0 +1,1 @@
+"""Settings, database engine and authentication shared by the web layer and the worker."""

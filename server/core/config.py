@@ -1,0 +1,75 @@
+"""Service settings from the environment (prefix ``CONDO_``) or a ``.env`` file.
+
+The names below are a contract: deployment files and automated checks set them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CONDO_", env_file=".env", extra="ignore")
+
+    # where blobs, checkpoints, teacher maps and (by default) the SQLite file live
+    data_dir: Path = Path("data")
+    # SQLAlchemy URL; default: sqlite:///<data_dir>/condo.db
+    database_url: str | None = None
+    # bearer tokens of clients (upload, poll, download), comma-separated in the environment
+    client_tokens: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    # bearer token of the admin routes; unset = admin routes refuse everyone
+    admin_token: str | None = None
+
+    # --- uploads ---
+    max_upload_bytes: int = 16 * 1024 * 1024  # whole request body, enforced while it streams in
+    max_image_pixels: int = 40_000_000  # width * height from the header, checked before decoding
+    max_image_side: int = 16384
+    idempotency_stale_s: float = 300.0  # an in-flight key older than this is taken as abandoned
+
+    # --- worker ---
+    lease_s: float = 60.0  # a job whose lease ran out is claimed again by any worker
+    poll_s: float = 1.0  # idle worker sleep between looks at the queue
+    label_batch: int = 8  # images claimed per lease
+    max_attempts: int = 5  # a job failing this often is marked failed and left alone
+    round_min_new: int = 32  # accepted labels not yet used by a round that trigger one
+    auto_rounds: bool = True  # False: rounds only through POST /v1/admin/rounds
+    # publish gate: validation median error may grow at most by this factor plus the absolute slack
+    publish_tolerance: float = 0.10
+    publish_slack_m: float = 0.05
+    publish_slack_deg: float = 1.0
+    round_conf: dict = Field(default_factory=dict)  # passed to server.training.rounds.run_round
+
+    @field_validator("client_tokens", mode="before")
+    @classmethod
+    def _split_tokens(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [t.strip() for t in value.split(",") if t.strip()]
+        return value
+
+    @property
+    def db_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'condo.db').resolve()}"
+
+    @property
+    def blob_dir(self) -> Path:
+        return self.data_dir / "blobs"
+
+    @property
+    def model_dir(self) -> Path:
+        return self.data_dir / "models"
+
+    @property
+    def work_dir(self) -> Path:
+        return self.data_dir / "work"
+
+    @property
+    def scene_dir(self) -> Path:
+        return self.data_dir / "scenes"
+
+
+def get_settings() -> Settings:
+    return Settings()

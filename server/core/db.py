@@ -1,0 +1,138 @@
+"""Database engine, sessions and the schema-version check.
+
+SQLite (the default) is opened in WAL mode with a busy timeout and ``synchronous=FULL``: a write the API
+acknowledged survives a power cut. Transactions that read then write use ``BEGIN IMMEDIATE`` (the
+``write_session``) so two writers never race on a snapshot; plain reads use a deferred ``BEGIN``.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.orm import Session, sessionmaker
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "busy_timeout_ms": 30_000,  # a writer waits this long for the lock before failing
+}
+
+
+class DatabaseNotAtHead(RuntimeError):
+    """The database schema is older (or newer) than this code: run `condo db upgrade`."""
+
+
+def make_engine(url: str, conf: dict | None = None) -> Engine:
+    conf = {**default_conf, **(conf or {})}
+    if not url.startswith("sqlite"):
+        return create_engine(url, pool_pre_ping=True)
+    path = url.split("///", 1)[-1]
+    if path and path != ":memory:":
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(url, connect_args={"timeout": conf["busy_timeout_ms"] / 1000,
+                                              "check_same_thread": False})
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record):
+        # let SQLAlchemy, not the sqlite3 module, decide where transactions begin
+        dbapi_conn.isolation_level = None
+        cursor = dbapi_conn.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute(f"PRAGMA busy_timeout={int(conf['busy_timeout_ms'])}")
+        cursor.execute("PRAGMA synchronous=FULL")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn):
+        immediate = conn.get_execution_options().get("sqlite_immediate", False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+    return engine
+
+
+class Database:
+    """An engine plus two session factories: reads (deferred) and read-modify-writes (immediate)."""
+
+    def __init__(self, url: str, conf: dict | None = None):
+        self.url = url
+        self.engine = make_engine(url, conf)
+        self._read = sessionmaker(self.engine, expire_on_commit=False)
+        self._write = sessionmaker(self.engine.execution_options(sqlite_immediate=True),
+                                   expire_on_commit=False)
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        """A session for reads; commit explicitly if you write a single independent row."""
+        with self._read() as s:
+            yield s
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """A read-modify-write transaction holding the write lock from its start; commits on exit."""
+        with self._write() as s, s.begin():
+            yield s
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+
+# --- migrations ----------------------------------------------------------------------------------
+
+def migrations_dir() -> Path:
+    """The Alembic script directory, from a source checkout or an installed package."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("migrations")
+    if spec is not None and spec.submodule_search_locations:
+        for loc in spec.submodule_search_locations:
+            if (Path(loc) / "env.py").is_file():
+                return Path(loc)
+    here = Path(__file__).resolve().parents[2] / "migrations"
+    if (here / "env.py").is_file():
+        return here
+    raise FileNotFoundError("cannot find the migrations/ directory (is the package installed whole?)")
+
+
+def alembic_config(url: str):
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(migrations_dir()))
+    cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    return cfg
+
+
+def upgrade(url: str, revision: str = "head") -> None:
+    from alembic import command
+
+    make_engine(url).dispose()  # creates the parent directory of a SQLite file
+    command.upgrade(alembic_config(url), revision)
+
+
+@functools.cache
+def head_revision() -> str:
+    from alembic.script import ScriptDirectory
+
+    return ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+
+
+def current_revision(engine: Engine) -> str | None:
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
+
+
+def check_at_head(engine: Engine) -> None:
+    """Refuse to run on a schema this code was not written for."""
+    current, head = current_revision(engine), head_revision()
+    if current != head:
+        raise DatabaseNotAtHead(
+            f"database {engine.url.render_as_string(hide_password=True)} is at revision {current or 'none'}, "
+            f"this code needs {head}: run `condo db upgrade`")

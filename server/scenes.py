@@ -1,0 +1,90 @@
+"""Bootstrapping a scene (`condo scene init`): teacher map + Train-only model, published as version 1.
+
+Each stage skips work already done (map file present, checkpoint manifest present), so an interrupted
+init is simply run again.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from server.core.config import Settings
+from server.core.db import Database
+from server.store import registry
+from server.store.tables import ModelVersionRow, Scene
+
+logger = logging.getLogger(__name__)
+
+default_conf: dict[str, Any] = {
+    "arch": "posenet",
+    "teacher": "hloc",  # server.teacher.teachers.TEACHERS
+    "teacher_conf": {},  # passed to load_teacher
+    "map_conf": {},  # passed to build_map
+    "train_conf": {},  # passed to train_model (max_iters, backbone, seed, ...)
+}
+
+
+class SceneError(ValueError):
+    """A scene that cannot be created as asked."""
+
+
+def register_scene(db: Database, name: str, dataset_dir: Path, *, teacher_kind: str, map_path: Path | None,
+                   arch: str, teacher_conf: dict | None = None, conf: dict | None = None) -> Scene:
+    """Insert (or update) the scene row: where its dataset, teacher and map are."""
+    with db.write() as s:
+        row = s.get(Scene, name)
+        if row is None:
+            row = Scene(name=name)
+            s.add(row)
+        row.dataset_dir = str(Path(dataset_dir).resolve())
+        row.teacher_kind, row.arch = teacher_kind, arch
+        row.map_path = str(Path(map_path).resolve()) if map_path else ""
+        row.teacher_conf, row.conf = dict(teacher_conf or {}), dict(conf or {})
+        s.flush()
+        s.expunge(row)
+        return row
+
+
+def init_scene(settings: Settings, db: Database, name: str, dataset_dir: Path,
+               conf: dict[str, Any] | None = None, progress=None) -> ModelVersionRow:
+    """Build the map and the Train-only model of scene ``name`` of a labelled dataset; publish v1."""
+    from server.data.scans import load_dataset
+    from server.teacher.teachers import build_map
+    from server.training.train import train_model
+
+    conf = {**default_conf, **(conf or {})}
+    dataset = load_dataset(Path(dataset_dir))
+    if name not in dataset.scenes:
+        if len(dataset.scenes) == 1:
+            logger.info("dataset scene %r served as scene %r", dataset.scenes[0], name)
+        else:
+            raise SceneError(f"{dataset_dir} has scenes {dataset.scenes}, not {name!r}")
+    data_scene = name if name in dataset.scenes else dataset.scenes[0]
+    with db.session() as s:
+        if registry.versions(s, name):
+            raise SceneError(f"scene {name!r} already has published versions; it is initialised")
+
+    scene_dir = settings.scene_dir / name
+    scene_dir.mkdir(parents=True, exist_ok=True)
+    map_path = None
+    if conf["teacher"] in ("hloc", "retrieval"):
+        map_path = scene_dir / "teacher-map.npz"
+        if not map_path.is_file():
+            logger.info("building the teacher map of %s", name)
+            map_path = Path(build_map(dataset, map_path, scene=data_scene, conf=conf["map_conf"]))
+    ckpt_dir = scene_dir / "train-only"
+    if not (ckpt_dir / "manifest.json").is_file():
+        logger.info("training the Train-only %s model of %s", conf["arch"], name)
+        train_model(dataset, conf["arch"], ckpt_dir, {"scene": data_scene, **conf["train_conf"]}, progress)
+    register_scene(db, name, dataset.root, teacher_kind=conf["teacher"], map_path=map_path, arch=conf["arch"],
+                   teacher_conf=conf["teacher_conf"], conf={"data_scene": data_scene})
+    from shared.checkpoint import read_manifest
+
+    metrics = read_manifest(ckpt_dir).get("metrics", {})
+    with db.write() as s:
+        row = registry.publish(s, settings.model_dir, name, ckpt_dir, parent=None, metrics=metrics)
+        s.expunge(row)
+    return row
+

@@ -1,0 +1,1 @@
+"""Persistent state: tables, content-addressed image blobs and the model registry."""

@@ -1,0 +1,52 @@
+"""Content-addressed storage of uploaded image bytes: ``<root>/<ab>/<cd>/<sha256>.<ext>``.
+
+A blob is written to a temporary file, fsynced, renamed into place and its directory fsynced, so once
+`put_blob` returns the bytes survive a crash. Writing the same bytes twice is a no-op.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+EXTENSIONS = {"image/jpeg": "jpg", "image/png": "png"}
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def blob_relpath(sha256: str, content_type: str) -> str:
+    return f"{sha256[:2]}/{sha256[2:4]}/{sha256}.{EXTENSIONS[content_type]}"
+
+
+def put_blob(root: Path, data: bytes, content_type: str) -> tuple[str, str]:
+    """Store bytes durably; returns (sha256, path relative to root)."""
+    sha = hashlib.sha256(data).hexdigest()
+    rel = blob_relpath(sha, content_type)
+    path = Path(root) / rel
+    if path.is_file() and path.stat().st_size == len(data):
+        return sha, rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+    return sha, rel
+
+
+def blob_path(root: Path, rel: str) -> Path:
+    return Path(root) / rel

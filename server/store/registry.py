@@ -1,0 +1,144 @@
+"""The versioned model registry: published checkpoints per scene and the ``latest`` alias.
+
+Publish protocol (a reader never sees a partial checkpoint; version numbers only increase):
+1. verify the checkpoint against its manifest, copy its files into ``<models>/<scene>/.tmp-<random>/``,
+   fsync each file and the directory;
+2. under the database write lock, pick ``n = 1 + max(versions in the table, v<k> directories on disk)``
+   and write ``version: n`` into the copied manifest;
+3. rename the temporary directory to ``v<n>`` and fsync the parent directory;
+4. insert the version row (and move the alias) in the same transaction, then commit.
+A crash before 4 leaves a ``v<n>`` directory without a row: no reader can reach it, and the next publish
+skips ``n`` because it counts directories too.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server.store.blobs import fsync_dir
+from server.store.tables import ModelVersionRow, Scene
+from shared.checkpoint import MANIFEST, ONNX, WEIGHTS, read_manifest, sha256_file
+from shared.schemas import FileInfo, ModelVersion
+
+logger = logging.getLogger(__name__)
+
+class RegistryError(ValueError):
+    """A checkpoint that cannot be published, or a version that does not exist."""
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _disk_max_version(scene_dir: Path) -> int:
+    numbers = [int(p.name[1:]) for p in scene_dir.glob("v*") if p.name[1:].isdigit()]
+    return max(numbers, default=0)
+
+
+def stage_checkpoint(model_dir: Path, scene: str, ckpt_dir: Path) -> tuple[Path, dict[str, Any]]:
+    """Steps 1: verify the checkpoint and copy it under a temporary name. Returns (tmp dir, manifest)."""
+    ckpt_dir = Path(ckpt_dir)
+    manifest = read_manifest(ckpt_dir)
+    if sha256_file(ckpt_dir / WEIGHTS) != manifest["weights_sha256"]:
+        raise RegistryError(f"{ckpt_dir}: weights do not match the manifest's sha256")
+    scene_dir = Path(model_dir) / scene
+    scene_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=scene_dir, prefix=".tmp-"))
+    try:
+        for src in ckpt_dir.iterdir():  # weights, ONNX, manifest and the trainer state rounds resume from
+            if src.is_file():
+                shutil.copyfile(src, tmp / src.name)
+                _fsync_file(tmp / src.name)
+        fsync_dir(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return tmp, manifest
+
+
+def publish(session: Session, model_dir: Path, scene: str, ckpt_dir: Path, *, parent: int | None,
+            metrics: dict[str, Any] | None = None, round_id: int | None = None,
+            promote: bool = True) -> ModelVersionRow:
+    """Steps 1-4 above. ``session`` must be a write session (it holds the lock until it commits)."""
+    tmp, manifest = stage_checkpoint(model_dir, scene, ckpt_dir)
+    try:
+        scene_dir = Path(model_dir) / scene
+        db_max = session.scalar(select(func.max(ModelVersionRow.version)).where(ModelVersionRow.scene == scene))
+        version = max(db_max or 0, _disk_max_version(scene_dir)) + 1
+        manifest = {**manifest, "version": version}  # lineage for the next round
+        with open(tmp / MANIFEST, "wb") as f:
+            f.write(json.dumps(manifest, indent=2).encode())
+            f.flush()
+            os.fsync(f.fileno())
+        final = scene_dir / f"v{version}"
+        os.rename(tmp, final)
+        fsync_dir(scene_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    files = {name: {"sha256": sha256_file(final / name), "bytes": (final / name).stat().st_size}
+             for name in (WEIGHTS, ONNX) if (final / name).is_file()}
+    row = ModelVersionRow(scene=scene, version=version, sha256=files[WEIGHTS]["sha256"],
+                          path=f"{scene}/v{version}", parent=parent, round_id=round_id,
+                          metrics=metrics or {}, files=files, manifest=manifest)
+    session.add(row)
+    if promote:
+        scene_row = session.get(Scene, scene)
+        if scene_row is None:
+            raise RegistryError(f"no scene {scene!r}")
+        scene_row.published_version = version
+    session.flush()
+    logger.info("published %s v%d (sha256 %s)", scene, version, row.sha256[:12])
+    return row
+
+
+def get_version(session: Session, scene: str, version: int) -> ModelVersionRow | None:
+    return session.scalar(select(ModelVersionRow).where(ModelVersionRow.scene == scene,
+                                                        ModelVersionRow.version == version))
+
+
+def latest(session: Session, scene: str) -> ModelVersionRow | None:
+    """The version the alias points at; the newest one when no alias was set."""
+    scene_row = session.get(Scene, scene)
+    if scene_row is None:
+        return None
+    if scene_row.published_version is not None:
+        return get_version(session, scene, scene_row.published_version)
+    return session.scalar(select(ModelVersionRow).where(ModelVersionRow.scene == scene)
+                          .order_by(ModelVersionRow.version.desc()).limit(1))
+
+
+def versions(session: Session, scene: str) -> list[ModelVersionRow]:
+    return list(session.scalars(select(ModelVersionRow).where(ModelVersionRow.scene == scene)
+                                .order_by(ModelVersionRow.version)))
+
+
+def promote(session: Session, scene: str, version: int) -> ModelVersionRow:
+    """Point the ``latest`` alias at an existing version (roll back or forward)."""
+    row = get_version(session, scene, version)
+    if row is None:
+        raise RegistryError(f"scene {scene!r} has no version {version}")
+    session.get(Scene, scene).published_version = version
+    session.flush()
+    return row
+
+
+def checkpoint_dir(model_dir: Path, row: ModelVersionRow) -> Path:
+    return Path(model_dir) / row.path
+
+
+def to_wire(row: ModelVersionRow) -> ModelVersion:
+    return ModelVersion(scene=row.scene, version=row.version, sha256=row.sha256,
+                        created=row.created_at.strftime("%Y-%m-%dT%H:%M:%SZ"), parent=row.parent,
+                        metrics=row.metrics or {},
+                        files={k: FileInfo(**v) for k, v in row.files.items()}, manifest=row.manifest)
