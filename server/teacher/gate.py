@@ -1,0 +1,73 @@
+"""The label-quality gate: accept a pose with its evidence, or reject it with a reason. Never a fallback.
+
+hloc, when PnP fails, returns the nearest database image's pose as if it were a result; for a teacher that
+is the worst outcome (a wrong label that looks right). Here a failed or weak localization is a rejection
+with a reason code the server stores, so the image is simply not used. Defaults are justified by the
+measurements in docs/teacher.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+default_conf = {
+    "min_keypoints": 30,          # fewer: blank, black or blurred image ("too_few_features")
+    "min_retrieval_matches": 12,  # best candidate's match count ("no_retrieval_match")
+    "min_matches": 20,            # 2D-3D correspondences before PnP ("too_few_matches")
+    "min_inliers": 25,            # distinct query keypoints consistent with the pose ("too_few_inliers")
+    "min_inlier_ratio": 0.2,      # inliers / correspondences ("low_inlier_ratio")
+    "max_position_std_m": None,   # from the PnP covariance; None: not checked ("uncertain_pose")
+}
+
+REASONS = ("too_few_features", "no_retrieval_match", "too_few_matches", "pnp_failed", "too_few_inliers",
+           "low_inlier_ratio", "uncertain_pose")
+
+
+@dataclass
+class Evidence:
+    """What localization found, whatever the outcome; the gate reads only this."""
+
+    num_keypoints: int = 0
+    best_retrieval_matches: int = 0
+    num_matches: int = 0
+    pnp_success: bool = False
+    num_inliers: int = 0
+    inlier_ratio: float = 0.0
+    position_std_m: float | None = None
+
+
+def position_std(covariance: np.ndarray | None, cam_from_world_rotation: np.ndarray) -> float | None:
+    """Largest standard deviation (m) of the camera centre, from pycolmap's 6x6 covariance.
+
+    pycolmap orders the tangent space as [rotation (3), translation (3)] of cam_from_world; with the
+    rotation held fixed the centre c = -R^T t has covariance R^T Sigma_t R (first-order, the rotation
+    part is ignored, which is enough for a gate)."""
+    if covariance is None:
+        return None
+    cov_t = np.asarray(covariance)[3:, 3:]
+    R = np.asarray(cam_from_world_rotation)
+    cov_c = R.T @ cov_t @ R
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov_c).max(), 0.0)))
+
+
+def judge(evidence: Evidence, conf: dict | None = None) -> str | None:
+    """None when the result is good enough to be a label, else the first failed check's reason code."""
+    conf = {**default_conf, **(conf or {})}
+    if evidence.num_keypoints < conf["min_keypoints"]:
+        return "too_few_features"
+    if evidence.best_retrieval_matches < conf["min_retrieval_matches"]:
+        return "no_retrieval_match"
+    if evidence.num_matches < conf["min_matches"]:
+        return "too_few_matches"
+    if not evidence.pnp_success:
+        return "pnp_failed"
+    if evidence.num_inliers < conf["min_inliers"]:
+        return "too_few_inliers"
+    if evidence.inlier_ratio < conf["min_inlier_ratio"]:
+        return "low_inlier_ratio"
+    limit = conf["max_position_std_m"]
+    if limit is not None and (evidence.position_std_m is None or evidence.position_std_m > limit):
+        return "uncertain_pose"
+    return None

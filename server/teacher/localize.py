@@ -1,0 +1,140 @@
+"""Localization of one query against a scene map: retrieval, 2D-3D matching, PnP, then the gate.
+
+Pipeline: RootSIFT on the query (resized to the map's resolution at most) -> VLAD top-k -> match against
+each candidate's triangulated keypoints, re-rank by match count, keep the best few -> 2D-3D
+correspondences -> ``pycolmap.estimate_and_refine_absolute_pose`` (LO-RANSAC, threshold scaled to the image
+size, seeded) -> `server.teacher.gate.judge`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pycolmap
+
+from server.data.scans import Intrinsics
+from shared.geometry import Pose
+
+from . import features, gate, matching, retrieval
+from .scenemap import SceneMap
+
+default_conf = {
+    "retrieval_top_k": 10,       # VLAD candidates matched with local features
+    "num_covisible": 5,          # candidates kept after re-ranking by match count
+    "min_candidate_matches": 8,  # a candidate with fewer matches adds nothing but outliers
+    "ransac_max_px": 3.0,        # PnP inlier threshold, px per 320 px of image width
+    "resize_max": None,          # working size (longest side); None: the map images' longest side
+    "seed": 0,
+    "matching": {},              # overrides of the map's matching conf
+    "gate": gate.default_conf,
+}
+
+
+@dataclass
+class Localization:
+    """The pose (None unless the gate accepted it), the rejection reason, and what was found."""
+
+    pose: Pose | None
+    reason: str | None
+    evidence: gate.Evidence
+    covariance: np.ndarray | None = None
+    candidates: list[int] = field(default_factory=list)  # map image indices, re-ranked, best first
+    timings_ms: dict = field(default_factory=dict)
+
+
+def merge_conf(conf: dict | None) -> dict:
+    conf = conf or {}
+    return {**default_conf, **conf, "gate": {**gate.default_conf, **conf.get("gate", {})}}
+
+
+def working_image(image: np.ndarray, intrinsics: Intrinsics, resize_max: int) -> tuple[np.ndarray, Intrinsics]:
+    """The image at most `resize_max` on its longest side, and intrinsics that match its pixels.
+
+    Intrinsics given for another resolution than the image's are first scaled to the image."""
+    h, w = image.shape[:2]
+    if (intrinsics.width, intrinsics.height) != (w, h):
+        intrinsics = intrinsics.scaled(w, h)
+    scale = resize_max / max(w, h)
+    if scale < 1.0:
+        nw, nh = round(w * scale), round(h * scale)
+        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        intrinsics = intrinsics.scaled(nw, nh)
+    return image, intrinsics
+
+
+def retrieve_and_match(scene_map: SceneMap, query: features.Features, conf: dict,
+                       timings: dict) -> tuple[list[int], list[int], np.ndarray]:
+    """VLAD top-k, local matches per candidate; returns (all ranked candidates, their match counts,
+    2D-3D pairs [m, 2] of (query keypoint, 3D point id) from the best few, deduplicated)."""
+    t0 = time.perf_counter()
+    global_desc = retrieval.vlad(query.descriptors, scene_map.codebook)
+    idx, _ = retrieval.top_k(global_desc, scene_map.global_descriptors, conf["retrieval_top_k"])
+    timings["retrieval"] = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    match_conf = {**matching.default_conf, **scene_map.conf.get("matching", {}), **conf["matching"]}
+    per_candidate = []
+    for i in idx:
+        rows = scene_map.image_rows(int(i))
+        m = matching.match(query.descriptors, scene_map.descriptors[rows].astype(np.float32), match_conf)
+        per_candidate.append((int(i), np.stack([m[:, 0], scene_map.point_ids[rows][m[:, 1]]], axis=1)))
+    # Re-rank by match count (stable: ties keep the VLAD order).
+    per_candidate.sort(key=lambda c: -len(c[1]))
+    ranked = [i for i, _ in per_candidate]
+    counts = [len(m) for _, m in per_candidate]
+    kept = [m for _, m in per_candidate[: conf["num_covisible"]] if len(m) >= conf["min_candidate_matches"]]
+    pairs = np.unique(np.concatenate(kept), axis=0) if kept else np.zeros((0, 2), np.int64)
+    timings["matching"] = 1e3 * (time.perf_counter() - t0)
+    return ranked, counts, pairs
+
+
+def localize(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
+             conf: dict | None = None) -> Localization:
+    conf = merge_conf(conf)
+    timings: dict[str, float] = {}
+    evidence = gate.Evidence()
+    resize_max = conf["resize_max"] or max(scene_map.intrinsics.width, scene_map.intrinsics.height)
+    image, intrinsics = working_image(image_bgr, intrinsics, resize_max)
+
+    t0 = time.perf_counter()
+    query = features.extract(image, scene_map.conf.get("features"))
+    timings["features"] = 1e3 * (time.perf_counter() - t0)
+    evidence.num_keypoints = len(query)
+
+    def finish(pose=None, covariance=None, candidates=()):
+        reason = gate.judge(evidence, conf["gate"])
+        return Localization(pose if reason is None else None, reason, evidence,
+                            covariance if reason is None else None, list(candidates), timings)
+
+    if len(query) < conf["gate"]["min_keypoints"]:
+        return finish()
+    ranked, counts, pairs = retrieve_and_match(scene_map, query, conf, timings)
+    evidence.best_retrieval_matches = counts[0] if counts else 0
+    evidence.num_matches = len(pairs)
+    if evidence.best_retrieval_matches < conf["gate"]["min_retrieval_matches"] or len(pairs) < 4:
+        return finish(candidates=ranked)
+
+    t0 = time.perf_counter()
+    px = max(intrinsics.width, intrinsics.height) / 320.0
+    camera = pycolmap.Camera(model="PINHOLE", width=intrinsics.width, height=intrinsics.height,
+                             params=[intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy])
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.max_error = float(conf["ransac_max_px"] * px)
+    estimation.ransac.random_seed = int(conf["seed"])
+    result = pycolmap.estimate_and_refine_absolute_pose(
+        query.keypoints[pairs[:, 0]], scene_map.points3d[pairs[:, 1]], camera,
+        estimation_options=estimation, return_covariance=True)
+    timings["pnp"] = 1e3 * (time.perf_counter() - t0)
+    if result is None:
+        return finish(candidates=ranked)
+    mask = np.asarray(result["inlier_mask"], bool)
+    # A query keypoint matched to two 3D points (two tracks of one physical point) counts once.
+    evidence.pnp_success = True
+    evidence.num_inliers = int(len(np.unique(pairs[mask, 0])))
+    evidence.inlier_ratio = evidence.num_inliers / max(1, len(np.unique(pairs[:, 0])))
+    cam_from_world = result["cam_from_world"]
+    covariance = np.asarray(result["covariance"]) if result.get("covariance") is not None else None
+    evidence.position_std_m = gate.position_std(covariance, cam_from_world.rotation.matrix())
+    return finish(Pose.from_colmap(cam_from_world), covariance, ranked)
