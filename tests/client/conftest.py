@@ -57,3 +57,92 @@ def jpeg_bytes(image_bgr) -> bytes:
     ok, buffer = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
     assert ok
     return buffer.tobytes()
+
+
+# --- a real server on loopback (uvicorn in a thread, migrated SQLite file) --------------------------------
+
+TOKEN = "client-token"
+SERVER_SCENE = "lab"
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """The condo app under uvicorn on a fixed loopback port; `stop()` and `start()` simulate an outage."""
+
+    token, scene = TOKEN, SERVER_SCENE
+
+    def __init__(self, data_dir: Path):
+        from server.core.config import Settings
+        from server.core.db import Database, upgrade
+        from server.scenes import register_scene
+
+        self.settings = Settings(data_dir=data_dir, client_tokens=TOKEN, admin_token="admin-token",
+                                 _env_file=None)
+        upgrade(self.settings.db_url)
+        self.db = Database(self.settings.db_url)
+        register_scene(self.db, SERVER_SCENE, data_dir, teacher_kind="hloc", map_path=None, arch="posenet")
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self._server = self._thread = None
+
+    def start(self) -> LiveServer:
+        import threading
+        import time
+
+        import uvicorn
+
+        from server.api.app import create_app
+
+        app = create_app(self.settings, self.db)
+        self._server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self._thread = threading.Thread(target=self._server.run, daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + 15
+        while not self._server.started:  # cross-thread start-up: poll with a deadline
+            assert time.monotonic() < deadline and self._thread.is_alive(), "uvicorn did not start"
+            time.sleep(0.01)
+        return self
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+            self._thread.join(10)
+            self._server = self._thread = None
+
+    def publish(self, ckpt: Path, parent: int | None = None):
+        """Publish a checkpoint through the server's registry; returns the version row."""
+        from server.store import registry
+
+        with self.db.write() as s:
+            row = registry.publish(s, self.settings.model_dir, SERVER_SCENE, ckpt, parent=parent)
+            s.expunge(row)
+        return row
+
+    def served_file(self, row, name: str) -> Path:
+        from server.store import registry
+
+        return registry.checkpoint_dir(self.settings.model_dir, row) / name
+
+    def image_count(self) -> int:
+        from sqlalchemy import func, select
+
+        from server.store.tables import Image
+
+        with self.db.session() as s:
+            return s.scalar(select(func.count()).select_from(Image).where(Image.scene == SERVER_SCENE))
+
+
+@pytest.fixture
+def server(tmp_path):
+    """A migrated, empty server (scene 'lab' registered, nothing published), not yet started."""
+    live = LiveServer(tmp_path / "server-data")
+    yield live
+    live.stop()
+    live.db.dispose()
