@@ -1,7 +1,136 @@
-"""Subcommands of this area (being written)."""
+"""`condo serve`, `condo worker`, `condo db upgrade`, `condo scene init`: run and set up the server."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
 
 import typer
 
+from condo.commands.errors import fail
+
+db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
+scene_app = typer.Typer(help="Scenes the server serves.", no_args_is_help=True)
+
+
+def _logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def _settings():
+    from pydantic import ValidationError
+
+    from server.core.config import Settings
+
+    try:
+        return Settings()
+    except ValidationError as e:
+        fail(f"bad CONDO_* setting: {e}")
+
+
+def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
+          port: int = typer.Option(8000, help="TCP port"),
+          log_level: str = typer.Option("info")) -> None:
+    """Run the HTTP API (uvicorn). Needs a database at head: run `condo db upgrade` first."""
+    import uvicorn
+
+    from server.api.app import create_app
+    from server.core.db import DatabaseNotAtHead
+
+    _logging(log_level)
+    try:
+        app = create_app(_settings())
+    except DatabaseNotAtHead as e:
+        fail(str(e))
+    uvicorn.run(app, host=host, port=port, log_level=log_level.lower())
+
+
+def worker(log_level: str = typer.Option("info"),
+           healthcheck: bool = typer.Option(False, "--healthcheck",
+                                            help="exit 0 if a worker beat in the last 60 s, else 1")) -> None:
+    """Run the background worker: label uploads, run budgeted rounds, publish gated versions."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy is imported (see docs/server.md)
+    import signal
+    import threading
+
+    from server.core.db import DatabaseNotAtHead
+    from server.worker import Worker, worker_alive
+
+    if healthcheck:
+        raise typer.Exit(0 if worker_alive(_settings()) else 1)
+
+    _logging(log_level)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        w = Worker(_settings())
+    except DatabaseNotAtHead as e:
+        fail(str(e))
+    try:
+        w.run(stop)
+    except KeyboardInterrupt:
+        pass
+
+
+@db_app.command("upgrade")
+def db_upgrade(revision: str = typer.Argument("head", help="target revision")) -> None:
+    """Create or migrate the database named by CONDO_DATABASE_URL (default: SQLite in CONDO_DATA_DIR)."""
+    from server.core.db import Database, current_revision, upgrade
+
+    settings = _settings()
+    _logging("info")
+    upgrade(settings.db_url, revision)
+    db = Database(settings.db_url)
+    typer.echo(f"database at revision {current_revision(db.engine)}")
+    db.dispose()
+
+
+@scene_app.command("init")
+def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path segment)"),
+               data_dir: Path = typer.Argument(..., help="labelled dataset (7-Scenes layout / condo.json)"),
+               arch: str = typer.Option("posenet", help="posenet | posetransformer"),
+               max_iters: int = typer.Option(4000, help="cap of the initial training's iterations"),
+               backbone: str = typer.Option("small", help="small | lite0 | auto"),
+               teacher: str = typer.Option("hloc", help="teacher kind: hloc | retrieval | external | ..."),
+               teacher_conf: str = typer.Option("{}", help="teacher settings as JSON"),
+               seed: int = typer.Option(0)) -> None:
+    """Build the scene's teacher map and Train-only model, and publish it as version 1."""
+    import re
+
+    from server.core.db import Database, DatabaseNotAtHead, check_at_head
+    from server.data.scans import DatasetError
+    from server.scenes import SceneError, init_scene
+
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", scene):
+        fail(f"scene name {scene!r}: use letters, digits, '_', '-', '.' (at most 64)")
+    if max_iters < 1:
+        fail("--max-iters must be at least 1")
+    if not data_dir.is_dir():
+        fail(f"{data_dir} is not a directory")
+    try:
+        tconf = json.loads(teacher_conf)
+    except json.JSONDecodeError as e:
+        fail(f"--teacher-conf is not JSON: {e}")
+    settings = _settings()
+    _logging("info")
+    db = Database(settings.db_url)
+    try:
+        check_at_head(db.engine)
+        row = init_scene(settings, db, scene, data_dir,
+                         {"arch": arch, "teacher": teacher, "teacher_conf": tconf,
+                          "train_conf": {"max_iters": max_iters, "backbone": backbone, "seed": seed}})
+    except (DatabaseNotAtHead, SceneError, DatasetError, ValueError) as e:
+        fail(str(e))
+    finally:
+        db.dispose()
+    typer.echo(f"scene {scene}: published version {row.version} (sha256 {row.sha256})")
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    app.command("serve")(serve)
+    app.command("worker")(worker)
+    app.add_typer(db_app, name="db")
+    app.add_typer(scene_app, name="scene")
