@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 
 from client.cache import CacheError, ModelCache
 from client.runtime import Runtime, load_runtime
@@ -56,6 +57,8 @@ def load_active(directory: Path, info: dict[str, Any], scene: str | None,
                 runtime_conf: dict[str, Any] | None = None) -> ActiveModel:
     manifest = info["manifest"]
     runtime = load_runtime(directory, manifest, scene, runtime_conf)
+    conf = manifest["preprocess"]  # one warm-up call, so the first localize() after a swap is not slow
+    runtime.run(np.zeros((1, 3, int(conf["height"]), int(conf["width"])), np.float32))
     return ActiveModel(int(info["version"]), info["sha256"], runtime, dict(manifest["preprocess"]), info)
 
 
