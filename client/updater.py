@@ -42,6 +42,10 @@ class DownloadRejected(ValueError):
     """A download or its metadata did not match what the server announced."""
 
 
+class DownloadCancelled(Exception):
+    """`stop()` was called while a download was streaming."""
+
+
 @dataclass(frozen=True)
 class ActiveModel:
     """What one localize() call needs, built completely before it becomes visible."""
@@ -172,6 +176,8 @@ class Updater:
         with self.http.stream("GET", url) as response, open(path, "wb") as f:
             response.raise_for_status()
             for chunk in response.iter_bytes(self.conf["chunk_bytes"]):
+                if self._stop.is_set():
+                    raise DownloadCancelled(url)
                 size += len(chunk)
                 if size > limit:
                     raise DownloadRejected(f"{url}: more than the announced {limit} bytes")
@@ -209,6 +215,8 @@ class Updater:
             try:
                 self.check_once()
                 failures = 0
+            except DownloadCancelled:
+                return
             except DownloadRejected:
                 failures += 1
             except (httpx.HTTPError, ValueError, OSError) as e:
