@@ -36,6 +36,7 @@ default_conf = {
     "min_tri_angle_deg": 1.5,    # below this a point's depth is too uncertain to be useful
     "min_track_length": 2,
     "seed": 0,
+    "num_threads": 1,            # OpenCV threads; 1 was 1.5x faster in wall time on the shared 2-core box
 }
 
 Progress = Callable[[int, int, dict], None]
@@ -105,6 +106,7 @@ def build_scene_map(frames: list[Frame], intrinsics: Intrinsics, scene: str, con
     """Triangulate a sparse map of `frames` (ground-truth poses) and index it for retrieval."""
     conf = _merge(conf)
     cv2.setRNGSeed(int(conf["seed"]))
+    cv2.setNumThreads(int(conf["num_threads"]))
     if len(frames) < 2:
         raise ValueError(f"scene {scene!r}: a map needs at least 2 posed images, got {len(frames)}")
 

@@ -1,0 +1,57 @@
+"""Session fixtures: the smoke preset generated once, and a teacher map built from it by the CLI.
+
+The map leaves out the training scans' held-out frames (``--exclude-heldout``), so those frames are honest
+queries: clean images the map has never seen.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from server.data.scans import Dataset, load_dataset, split_scan  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def smoke_dir(tmp_path_factory) -> Path:
+    from server.data.synth import generate
+
+    out = tmp_path_factory.mktemp("smoke")
+    generate("smoke", out, seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def smoke(smoke_dir) -> Dataset:
+    return load_dataset(smoke_dir)
+
+
+@pytest.fixture(scope="session")
+def smoke_map(smoke_dir, tmp_path_factory) -> Path:
+    from condo.cli import app
+
+    out = tmp_path_factory.mktemp("map") / "smoke.npz"
+    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
+                                      "--exclude-heldout"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def heldout_frames(smoke):
+    """Held-out frames of the training scans (clean conditions, not in the map)."""
+    return [f for scan in smoke.by_role("train") for f in split_scan(scan, 0)[1]]
+
+
+def read(frame) -> np.ndarray:
+    image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
+    assert image is not None
+    return image
