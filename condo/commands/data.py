@@ -23,7 +23,8 @@ def synth(
     if preset not in PRESETS:
         fail(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     with progress_bar(f"synth {preset}", enabled=not as_json) as update:
-        root = generate(preset, out_dir, seed=seed, progress=lambda done, total: update(done, total))
+        generate(preset, out_dir, seed=seed, progress=lambda done, total: update(done, total))
+    root = out_dir
     meta = json.loads((Path(root) / "condo.json").read_text())
     summary = {"path": str(root), "scans": [{k: s[k] for k in ("name", "scene", "role", "num_frames")}
                                              for s in meta["scans"]]}

@@ -25,5 +25,6 @@ class PoseLoss(nn.Module):
         q_true = q_true / torch.linalg.vector_norm(q_true, dim=-1, keepdim=True)
         orientation = torch.linalg.vector_norm(q - q_true, dim=-1)
         loss = position * torch.exp(-self.s_t) + self.s_t + orientation * torch.exp(-self.s_r) + self.s_r
-        return loss.mean(), {"position": float(position.mean()), "orientation": float(orientation.mean()),
-                             "s_t": float(self.s_t), "s_r": float(self.s_r)}
+        parts = {"position": position.mean().item(), "orientation": orientation.mean().item(),
+                 "s_t": self.s_t.item(), "s_r": self.s_r.item()}
+        return loss.mean(), parts

@@ -48,6 +48,13 @@ def round_iterations(num_new: int, budget_b: float, batch_size: int, multiplier:
     return max(1, math.ceil(num_new * budget_b * multiplier / batch_size))
 
 
+def uniform_batches(num_items: int, batch_size: int, iterations: int, seed: int):
+    """Index batches drawn uniformly, with replacement, from all items (S ∪ Δ or the replay buffer)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(iterations):
+        yield rng.integers(0, num_items, size=batch_size)
+
+
 def run_round(ckpt_dir: Path, labelled: list[Sample], pool: list[Sample], num_new: int, out_dir: Path,
               conf: dict[str, Any] | None = None, progress: Callable[[int, int, dict], None] | None = None,
               **manifest_fields: Any) -> dict[str, Any]:
@@ -68,16 +75,15 @@ def run_round(ckpt_dir: Path, labelled: list[Sample], pool: list[Sample], num_ne
     trainer.load_state(ckpt_dir)
     for scene in new_scenes:  # a new scene adds a head, normalised on its own labelled samples
         model.add_scene(scene)
-        mean, scale = position_normalization([x for x in data if x.source == "gt"] or data, scene)
+        of_scene = [x for x in data if x.scene == scene]
+        mean, scale = position_normalization([x for x in of_scene if x.source == "gt"] or of_scene, scene)
         model.set_position_normalization(scene, mean, scale)
         trainer.add_scene_head(scene)
     model.to(memory_format=torch.channels_last)
 
     torch.manual_seed(conf["seed"])
-    rng = np.random.default_rng(conf["seed"])
     started, losses = time.time(), []
-    for it in range(iterations):
-        idx = rng.integers(0, len(data), size=batch)  # uniform over S ∪ Δ
+    for it, idx in enumerate(uniform_batches(len(data), batch, iterations, conf["seed"])):
         stats = trainer.step([data[i] for i in idx], lr_at(it, iterations, conf["lr"], conf["warmup_iters"]))
         losses.append(stats["loss"])
         if progress:

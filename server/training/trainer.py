@@ -118,7 +118,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
-        return {"loss": float(loss), **parts}
+        return {"loss": loss.item(), **parts}
 
 
 def lr_at(iteration: int, total: int, base_lr: float, warmup: int) -> float:

@@ -1,0 +1,54 @@
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from server.data.scans import load_dataset, split_scan
+from server.training.evaluate import evaluate_dataset, evaluate_model
+from shared.checkpoint import WEIGHTS, load_checkpoint, read_manifest
+from shared.geometry import position_error
+from shared.models.apr import InferenceModel
+from shared.preprocess import preprocess
+
+
+def test_short_training_beats_the_mean_pose_baseline_by_a_wide_margin(smoke_dataset, smoke_checkpoint):
+    dataset = load_dataset(smoke_dataset)
+    learn = [f for s in dataset.by_role("train") for f in split_scan(s)[0]]
+    held = [f for s in dataset.by_role("train") for f in split_scan(s)[1]]
+    mean_centre = np.mean([f.pose.t for f in learn], axis=0)
+    baseline = np.median(position_error(np.tile(mean_centre, (len(held), 1)), np.stack([f.pose.t for f in held])))
+    model, manifest = load_checkpoint(smoke_checkpoint)
+    trained = evaluate_model(model, held, manifest["preprocess"])
+    assert trained["median_m"] < 0.4 * baseline, (trained, baseline)
+
+
+def test_manifest_records_the_budget_from_the_iterations_to_converge(smoke_checkpoint):
+    manifest = read_manifest(smoke_checkpoint)
+    assert 0 < manifest["iterations"] <= manifest["iterations_run"] <= 300
+    assert manifest["budget_b"] == manifest["iterations"] * manifest["batch_size"] / manifest["num_labelled"]
+
+
+def test_weights_load_as_a_plain_state_dict(smoke_checkpoint):
+    state = torch.load(smoke_checkpoint / WEIGHTS, weights_only=True)
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+
+
+def test_onnx_export_matches_torch(smoke_dataset, smoke_checkpoint):
+    model, manifest = load_checkpoint(smoke_checkpoint)
+    frame = load_dataset(smoke_dataset).scans[0].frames[5]
+    import cv2
+
+    x = preprocess(cv2.imread(str(frame.image_path)), manifest["preprocess"])[None]
+    session = ort.InferenceSession(str(smoke_checkpoint / "model.onnx"), providers=["CPUExecutionProvider"])
+    t_onnx, q_onnx = session.run(None, {"image": x})
+    with torch.no_grad():
+        t, q = InferenceModel(model)(torch.from_numpy(x))
+    assert np.abs(t_onnx - t.numpy()).max() < 1e-4 and np.abs(q_onnx - q.numpy()).max() < 1e-4
+
+
+def test_evaluation_reports_training_and_inference_scans_separately(smoke_dataset, smoke_checkpoint):
+    model, manifest = load_checkpoint(smoke_checkpoint)
+    result = evaluate_dataset(model, load_dataset(smoke_dataset), manifest["preprocess"])
+    assert set(result) == {"train", "inference", "scans"}
+    assert {s["role"] for s in result["scans"].values()} == {"train", "inference"}
+    for key in ("median_m", "median_deg", "mean_m", "mean_deg"):
+        assert np.isfinite(result["train"][key]) and np.isfinite(result["inference"][key])
