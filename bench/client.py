@@ -41,8 +41,9 @@ def make_checkpoint(arch: str, backbone: str, out_dir: Path) -> Path:
 
 
 def summarize(ms: list[float]) -> dict[str, float]:
+    """Median and p99 as asked; p5 as well, which approaches the unloaded cost on a shared machine."""
     return {"median_ms": round(float(np.median(ms)), 3), "p99_ms": round(float(np.percentile(ms, 99)), 3),
-            "n": len(ms)}
+            "p5_ms": round(float(np.percentile(ms, 5)), 3), "n": len(ms)}
 
 
 def command(
@@ -101,8 +102,8 @@ def command(
 
     table = Table(title=f"localize() on a decoded 320x240 frame -> {results['model_input']}, 1 thread "
                         f"(preprocessing alone: median {results['preprocess']['median_ms']:.2f} ms)")
-    for col in ("arch", "backbone", "runtime", "median ms", "p99 ms"):
+    for col in ("arch", "backbone", "runtime", "median ms", "p99 ms", "p5 ms"):
         table.add_column(col)
     for name, r in results["localize"].items():
-        table.add_row(*name.split("/"), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}")
+        table.add_row(*name.split("/"), f"{r['median_ms']:.2f}", f"{r['p99_ms']:.2f}", f"{r['p5_ms']:.2f}")
     Console().print(table)
