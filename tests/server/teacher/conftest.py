@@ -12,8 +12,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from pathlib import Path  # noqa: E402
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
@@ -50,8 +48,3 @@ def heldout_frames(smoke):
     """Held-out frames of the training scans (clean conditions, not in the map)."""
     return [f for scan in smoke.by_role("train") for f in split_scan(scan, 0)[1]]
 
-
-def read(frame) -> np.ndarray:
-    image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
-    assert image is not None
-    return image
