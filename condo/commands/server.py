@@ -63,6 +63,10 @@ def worker(log_level: str = typer.Option("info"),
         raise typer.Exit(0 if worker_alive(_settings()) else 1)
 
     _logging(log_level)
+    try:  # pycolmap's glog installs a failure handler on SIGTERM at import: import it first, then ours wins
+        import pycolmap  # noqa: F401
+    except ImportError:
+        pass
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:

@@ -24,7 +24,8 @@ async def dashboard(request: Request, _: str = Depends(require_admin)):
 
     def build():
         with request.app.state.db.session() as s:
-            return stats.dashboard(s, settings.data_dir, heartbeat_timeout_s=max(10.0, 3 * settings.poll_s + 5))
+            timeout = settings.lease_s + 3 * settings.poll_s + 5  # a training round beats every lease_s / 3
+            return stats.dashboard(s, settings.data_dir, heartbeat_timeout_s=timeout)
 
     return await run_in_threadpool(build)
 

@@ -2,27 +2,19 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 import uvicorn
+from api_helpers import ADMIN, CLIENT, encode, free_port
 from fastapi.testclient import TestClient
 
 from server.api.app import create_app
 from server.core.config import Settings
 from server.core.db import Database, upgrade
 from server.scenes import register_scene
-
-CLIENT, ADMIN = "client-token-1", "admin-token-1"
-
-
-def client_auth(token: str = CLIENT) -> dict[str, str]:
-    return {"Authorization": f"Bearer {token}"}
 
 
 @pytest.fixture
@@ -51,13 +43,6 @@ def client(app) -> TestClient:
         yield c
 
 
-def encode(ext: str, width: int = 64, height: int = 48, seed: int = 0) -> bytes:
-    image = np.random.default_rng(seed).integers(0, 255, (height, width, 3), dtype=np.uint8)
-    ok, buf = cv2.imencode(ext, image)
-    assert ok
-    return buf.tobytes()
-
-
 @pytest.fixture
 def jpeg() -> bytes:
     return encode(".jpg")
@@ -66,12 +51,6 @@ def jpeg() -> bytes:
 @pytest.fixture
 def png() -> bytes:
     return encode(".png", seed=1)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from conftest import ADMIN, client_auth
+from api_helpers import ADMIN, client_auth
 
 ADMIN_AUTH = {"Authorization": f"Bearer {ADMIN}"}
 

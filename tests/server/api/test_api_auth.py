@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import ADMIN, CLIENT
+from api_helpers import ADMIN, CLIENT
 
 CLIENT_ROUTES = [("POST", "/v1/scenes/lab/images"), ("GET", "/v1/scenes/lab/models/latest"),
                  ("GET", "/v1/scenes/lab/models/1"), ("GET", "/v1/scenes/lab/models/1/weights"),

@@ -6,7 +6,7 @@ import hashlib
 import io
 
 import torch
-from conftest import client_auth
+from api_helpers import client_auth
 
 from shared.checkpoint import model_from_manifest
 

@@ -12,7 +12,7 @@ from urllib.parse import urlparse
 
 import httpx
 import pytest
-from conftest import client_auth, encode
+from api_helpers import client_auth, encode
 from sqlalchemy import func, select
 
 from server.store.tables import IdempotencyKey, Image, Job

@@ -1,85 +1,13 @@
-"""Fixtures of the worker tests: the smoke dataset (cached across runs), a bootstrapped data dir, and
-helpers to run `condo serve` / `condo worker` as real processes."""
+"""Fixtures of the worker tests: a bootstrapped data dir (`condo db upgrade` + `condo scene init`) on the
+smoke dataset (the session fixture `smoke_dataset` of tests/conftest.py)."""
 
 from __future__ import annotations
 
-import os
 import shutil
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[3]
-CLIENT, ADMIN = "client-e2e", "admin-e2e"
-MAX_ITERS = 30  # the Train-only model only has to exist; the test is about the service
-
-
-def condo_env(data_dir: Path, **overrides: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CONDO_")}
-    env.update({"CONDO_DATA_DIR": str(data_dir), "CONDO_CLIENT_TOKENS": CLIENT, "CONDO_ADMIN_TOKEN": ADMIN,
-                "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO)})
-    env.update(overrides)
-    return env
-
-
-def condo(*args: str, env: dict[str, str], timeout: float = 600) -> subprocess.CompletedProcess:
-    result = subprocess.run([sys.executable, "-m", "condo.cli", *args], cwd=REPO, env=env, capture_output=True,
-                            text=True, timeout=timeout)
-    assert result.returncode == 0, f"condo {' '.join(args)} failed:\n{result.stdout}\n{result.stderr}"
-    return result
-
-
-def start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "condo.cli", *args], cwd=REPO, env=env,
-                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
-    """Poll a cross-process condition until it holds (returns its value) or the deadline passes."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(interval)
-
-
-@pytest.fixture(scope="session")
-def smoke_dataset(request) -> Path:
-    """The smoke preset (seed 0), generated once per machine into pytest's cache."""
-    from server.data.synth import generate
-
-    cache = Path(request.config.cache.mkdir("condo-smoke-seed0"))
-    final = cache / "smoke"
-    if not (final / "condo.json").is_file():
-        partial = cache / "partial"
-        shutil.rmtree(partial, ignore_errors=True)
-        generate("smoke", partial, seed=0)
-        shutil.rmtree(final, ignore_errors=True)
-        partial.rename(final)
-    return final
+from worker_helpers import MAX_ITERS, condo, condo_env
 
 
 @pytest.fixture(scope="session")

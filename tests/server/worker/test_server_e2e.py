@@ -12,7 +12,7 @@ import json
 
 import httpx
 import torch
-from conftest import ADMIN, CLIENT, condo_env, free_port, start, stop, wait_for
+from worker_helpers import ADMIN, CLIENT, condo_env, free_port, start, stop, wait_for
 
 from server.data.scans import load_dataset
 from shared.checkpoint import model_from_manifest
