@@ -51,7 +51,8 @@ def build_map_command(
             update(done, total, info)
 
         try:
-            path = build_map(dataset, out, scene=scene, conf={"seed": seed, "exclude_heldout": exclude_heldout}, progress=progress)
+            conf = {"seed": seed, "exclude_heldout": exclude_heldout}
+            path = build_map(dataset, out, scene=scene, conf=conf, progress=progress)
         except (FileNotFoundError, ValueError) as e:
             fail(str(e))
     scene_map = load_map(path)

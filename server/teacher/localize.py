@@ -22,12 +22,14 @@ from . import features, gate, matching, retrieval
 from .scenemap import SceneMap
 
 default_conf = {
-    "retrieval_top_k": 10,       # VLAD candidates matched with local features
-    "num_covisible": 5,          # candidates kept after re-ranking by match count
+    "retrieval_top_k": 5,        # VLAD candidates matched with local features (10: same results, +20 ms)
+    "num_covisible": 3,          # candidates kept after re-ranking by match count
     "min_candidate_matches": 8,  # a candidate with fewer matches adds nothing but outliers
     "ransac_max_px": 3.0,        # PnP inlier threshold, px per 320 px of image width
     "resize_max": None,          # working size (longest side); None: the map images' longest side
     "seed": 0,
+    "features": {"max_keypoints": 512},  # query overrides of the map's feature conf: 512 strongest
+                                         # keypoints halve matching time, same accuracy on office-loop
     "matching": {},              # overrides of the map's matching conf
     "gate": gate.default_conf,
 }
@@ -47,7 +49,8 @@ class Localization:
 
 def merge_conf(conf: dict | None) -> dict:
     conf = conf or {}
-    return {**default_conf, **conf, "gate": {**gate.default_conf, **conf.get("gate", {})}}
+    return {**default_conf, **conf, "gate": {**gate.default_conf, **conf.get("gate", {})},
+            "features": {**default_conf["features"], **conf.get("features", {})}}
 
 
 def working_image(image: np.ndarray, intrinsics: Intrinsics, resize_max: int) -> tuple[np.ndarray, Intrinsics]:
@@ -99,7 +102,7 @@ def localize(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
     image, intrinsics = working_image(image_bgr, intrinsics, resize_max)
 
     t0 = time.perf_counter()
-    query = features.extract(image, scene_map.conf.get("features"))
+    query = features.extract(image, {**scene_map.conf.get("features", {}), **conf["features"]})
     timings["features"] = 1e3 * (time.perf_counter() - t0)
     evidence.num_keypoints = len(query)
 

@@ -1,0 +1,227 @@
+"""`condo bench teacher`: the hloc teacher's cost and label quality, per condition, and the gate sweep.
+
+One core: OpenCV and OpenBLAS pinned to one thread; "cpu ms" is process CPU time per query (robust to
+other load on a shared machine), "wall ms" the elapsed time. Localization runs once with the gate wide
+open, so the same pass yields the default gate's outcome (the gate only reads the evidence) and how the
+accepted / wrong-accepted rates move with the thresholds: the measurements behind docs/teacher.md.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import typer
+
+DEFAULT_DATA = Path("/tmp/condo-data/office-loop")
+OPEN_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
+             "min_inlier_ratio": 0.0, "max_position_std_m": None}
+SWEEP_MIN_INLIERS = (0, 10, 15, 20, 25, 30, 40, 60)
+SWEEP_MIN_RATIO = (0.0, 0.1, 0.2, 0.3, 0.4)
+
+
+def one_thread() -> None:
+    """Pin OpenCV and numpy's OpenBLAS to one thread, even when numpy is already imported."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    import numpy
+
+    for lib in glob.glob(os.path.join(os.path.dirname(numpy.__file__), "..", "numpy.libs", "*openblas*.so*")):
+        handle = ctypes.CDLL(lib)
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                     "openblas_set_num_threads"):
+            if hasattr(handle, name):
+                getattr(handle, name)(1)
+                break
+
+
+def measure(scene_map, frames, intrinsics, width: int, height: int, progress=None) -> list[dict]:
+    """Localize every frame at width x height with the gate open; one row of evidence and error each."""
+    import cv2
+
+    from server.teacher import localize
+    from shared.geometry import position_error, rotation_error_deg
+
+    conf = {"gate": OPEN_GATE, "resize_max": max(width, height)}
+    rows = []
+    for n, frame in enumerate(frames):
+        image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
+        if image.shape[:2] != (height, width):
+            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        loc = localize.localize(scene_map, image, intrinsics, conf)
+        cpu_ms, wall_ms = 1e3 * (time.process_time() - cpu0), 1e3 * (time.perf_counter() - wall0)
+        ev = loc.evidence
+        row = {"scan": frame.scan, "cpu_ms": cpu_ms, "wall_ms": wall_ms, **loc.timings_ms,
+               **{k: getattr(ev, k) for k in ev.__dataclass_fields__}, "error_m": None, "error_deg": None}
+        if loc.pose is not None:
+            row["error_m"] = float(position_error(loc.pose, frame.pose))
+            row["error_deg"] = float(rotation_error_deg(loc.pose, frame.pose))
+        rows.append(row)
+        if progress:
+            progress(n + 1, len(frames))
+    return rows
+
+
+def negative_images(count: int, seed: int = 1000) -> list[np.ndarray]:
+    """Images of places that are not in the map: other city blocks, an indoor room, random noise."""
+    from server.data.synth.conditions import make as make_conditions
+    from server.data.synth.pipeline import build_world, render_frame
+    from server.data.synth.presets import INTRINSICS, PRESETS
+    from server.data.synth.trajectory import poses as trajectory_poses
+    from server.data.synth.world import scene_rng
+
+    specs = [("block", PRESETS["office-loop"]["scenes"]["office-loop"]),
+             ("room", PRESETS["pose-change"]["scenes"]["room"])]
+    images = []
+    for name, spec in specs:
+        w = build_world(name, spec, seed)
+        c2ws = trajectory_poses(w, count, scene_rng(seed, name, 3, 0), {})
+        images += [render_frame(w, make_conditions(weather="sunny"), c2w, INTRINSICS, seed, 0, i)
+                   for i, c2w in enumerate(c2ws)]
+    rng = np.random.default_rng(seed)
+    images += [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(count)]
+    return images
+
+
+def measure_negatives(scene_map, images, intrinsics, progress=None) -> list[dict]:
+    """Open-gate evidence for images that must all be rejected: any pose found is wrong."""
+    from server.teacher import localize
+
+    rows = []
+    for n, image in enumerate(images):
+        loc = localize.localize(scene_map, image, intrinsics, {"gate": OPEN_GATE})
+        ev = loc.evidence
+        rows.append({**{k: getattr(ev, k) for k in ev.__dataclass_fields__},
+                     "error_m": float("inf") if loc.pose is not None else None, "error_deg": float("inf")})
+        if progress:
+            progress(n + 1, len(images))
+    return rows
+
+
+def outcome(rows: list[dict], gate_conf: dict, wrong_m: float, wrong_deg: float) -> dict:
+    from server.teacher import gate
+
+    accepted = [r for r in rows if r["error_m"] is not None and gate.judge(
+        gate.Evidence(**{k: r[k] for k in gate.Evidence.__dataclass_fields__}), gate_conf) is None]
+    wrong = [r for r in accepted if r["error_m"] > wrong_m or r["error_deg"] > wrong_deg]
+    err_m = [r["error_m"] for r in accepted]
+    err_deg = [r["error_deg"] for r in accepted]
+    return {"n": len(rows), "accepted_rate": len(accepted) / max(1, len(rows)),
+            "wrong_accepted_rate": len(wrong) / max(1, len(accepted)),
+            "median_m": float(np.median(err_m)) if err_m else None,
+            "median_deg": float(np.median(err_deg)) if err_deg else None,
+            "mean_m": float(np.mean(err_m)) if err_m else None,
+            "max_inliers_of_wrong": max((r["num_inliers"] for r in rows if r["error_m"] is not None and (
+                r["error_m"] > wrong_m or r["error_deg"] > wrong_deg)), default=0)}
+
+
+def command(
+    data_dir: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset; office-loop is generated if missing"),
+    map_file: Path = typer.Option(None, "--map", help="teacher map (default: DATA/teacher-map.npz, built "
+                                                     "if missing)"),
+    resolution: str = typer.Option("320x240", help="query size WIDTHxHEIGHT"),
+    every: int = typer.Option(1, help="use every n-th inference frame (faster, coarser)"),
+    negatives: int = typer.Option(20, help="images per kind not in the map (other block, room, noise)"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """ms/query on 1 core and accepted / wrong-accepted rate per condition, plus the gate sweep."""
+    from condo.commands.errors import fail
+    from condo.commands.progress import console, progress_bar
+    from server.data.scans import load_dataset
+    from server.teacher import gate
+    from server.teacher.scenemap import load_map
+    from server.teacher.teachers import build_map
+
+    one_thread()
+    try:
+        width, height = (int(v) for v in resolution.lower().split("x"))
+    except ValueError:
+        fail(f"--resolution {resolution!r} is not WIDTHxHEIGHT")
+    if every < 1:
+        fail("--every must be at least 1")
+    if not (data_dir / "condo.json").is_file() and data_dir == DEFAULT_DATA:
+        from server.data.synth import generate
+
+        with progress_bar("generate office-loop", None, enabled=not as_json) as update:
+            generate("office-loop", data_dir, seed=0, progress=update)
+    dataset = load_dataset(data_dir)
+    map_file = map_file or data_dir / "teacher-map.npz"
+    if not map_file.is_file():
+        with progress_bar("build map", None, enabled=not as_json) as update:
+            build_map(dataset, map_file, progress=update)
+    scene_map = load_map(map_file)
+    scene = scene_map.scene
+    scans = dataset.by_role("inference", scene)
+    frames = [f for s in scans for f in s.frames[::every]]
+    if not frames:
+        fail(f"{data_dir}: no inference frames of scene {scene!r}")
+    wrong_m, wrong_deg = 0.005 * dataset.scene_extent_m[scene], 2.0
+    with progress_bar("hloc teacher", len(frames), enabled=not as_json) as update:
+        rows = measure(scene_map, frames, dataset.intrinsics, width, height, update)
+
+    with progress_bar("negatives", 3 * negatives, enabled=not as_json) as update:
+        negative_rows = measure_negatives(scene_map, negative_images(negatives), dataset.intrinsics, update)
+
+    default_gate = gate.default_conf
+    timing = {k: float(np.median([r.get(k, 0.0) for r in rows]))
+              for k in ("cpu_ms", "wall_ms", "features", "retrieval", "matching", "pnp")}
+    timing["p90_cpu_ms"] = float(np.percentile([r["cpu_ms"] for r in rows], 90))
+    report = {
+        "resolution": [width, height], "map": str(map_file), "wrong_threshold_m": wrong_m,
+        "wrong_threshold_deg": wrong_deg, "median_ms_per_query": timing,
+        "all": outcome(rows, default_gate, wrong_m, wrong_deg),
+        "per_condition": {f"{s.name}: {s.description}": outcome([r for r in rows if r["scan"] == s.name],
+                                                                default_gate, wrong_m, wrong_deg)
+                          for s in scans},
+        "negatives": outcome(negative_rows, default_gate, wrong_m, wrong_deg),
+        "sweep_min_inliers": {str(k): outcome(rows, {**default_gate, "min_inliers": k}, wrong_m, wrong_deg)
+                              for k in SWEEP_MIN_INLIERS},
+        "sweep_min_inlier_ratio": {str(k): outcome(rows, {**default_gate, "min_inlier_ratio": k}, wrong_m,
+                                                   wrong_deg) for k in SWEEP_MIN_RATIO},
+        "negatives_sweep_min_inliers": {str(k): outcome(negative_rows, {**default_gate, "min_inliers": k,
+                                                                        "min_inlier_ratio": 0.0}, wrong_m, wrong_deg)
+                                        for k in SWEEP_MIN_INLIERS},
+        "negatives_sweep_min_inlier_ratio": {str(k): outcome(negative_rows, {**default_gate, "min_inliers": 0,
+                                                                             "min_inlier_ratio": k}, wrong_m,
+                                                             wrong_deg) for k in SWEEP_MIN_RATIO},
+        "negatives_max_inliers": max((r["num_inliers"] for r in negative_rows), default=0),
+        "negatives_max_inlier_ratio": max((r["inlier_ratio"] for r in negative_rows), default=0.0),
+    }
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    from rich.table import Table
+
+    console.print(f"hloc teacher at {width}x{height}, 1 core: median {timing['cpu_ms']:.1f} ms CPU / query "
+                  f"(p90 {timing['p90_cpu_ms']:.1f}; features {timing['features']:.1f}, retrieval "
+                  f"{timing['retrieval']:.1f}, matching {timing['matching']:.1f}, PnP {timing['pnp']:.1f} ms "
+                  f"wall), wall {timing['wall_ms']:.1f} ms")
+
+    def table(title: str, rows_by_name: dict) -> Table:
+        t = Table(title=title)
+        for col in ("", "n", "accepted", "wrong", "median m", "median °", "max inliers of wrong"):
+            t.add_column(col, justify="left" if not col else "right")
+        for name, o in rows_by_name.items():
+            t.add_row(name, str(o["n"]), f"{100 * o['accepted_rate']:.1f} %",
+                      f"{100 * o['wrong_accepted_rate']:.2f} %",
+                      "-" if o["median_m"] is None else f"{o['median_m']:.3f}",
+                      "-" if o["median_deg"] is None else f"{o['median_deg']:.2f}", str(o["max_inliers_of_wrong"]))
+        return t
+
+    console.print(table(f"per condition (wrong: > {wrong_m:.3f} m or > {wrong_deg:.0f}°)",
+                        {**report["per_condition"], "all": report["all"]}))
+    console.print(table("gate sweep: min_inliers", report["sweep_min_inliers"]))
+    console.print(table("gate sweep: min_inlier_ratio", report["sweep_min_inlier_ratio"]))
+    console.print(table("negatives (not in the map; every acceptance is wrong): min_inliers, ratio gate off",
+                        report["negatives_sweep_min_inliers"]))
+    console.print(table("negatives: min_inlier_ratio, inlier gate off", report["negatives_sweep_min_inlier_ratio"]))
+    console.print(f"negatives: at most {report['negatives_max_inliers']} inliers, inlier ratio "
+                  f"{report['negatives_max_inlier_ratio']:.2f}; default gate accepts "
+                  f"{100 * report['negatives']['accepted_rate']:.1f} %")
