@@ -19,6 +19,7 @@ default_conf: dict[str, Any] = {
     "backend": "auto",  # "auto" (onnx if onnxruntime is importable and the checkpoint has model.onnx), "onnx", "torch"
     "threads": 1,  # intra-op threads of the ONNX Runtime session; 1 keeps localize() off the app's cores
     "torch_threads": None,  # torch.set_num_threads is process-wide: set it only when asked
+    "torch_jit": True,  # trace + freeze the torch model at load (~1 s): about 2x faster than eager on CPU
 }
 
 BACKENDS = ("auto", "onnx", "torch")
@@ -67,7 +68,7 @@ class TorchRuntime:
     backend = "torch"
 
     def __init__(self, manifest: dict[str, Any], weights_path: Path, expected_sha256: str | None,
-                 scene: str | None, torch_threads: int | None = None):
+                 scene: str | None, torch_threads: int | None = None, jit: bool = True):
         import torch
 
         from shared.checkpoint import load_weights, model_from_manifest
@@ -79,6 +80,24 @@ class TorchRuntime:
         model.load_state_dict(load_weights(weights_path, expected_sha256))
         self.model = InferenceModel(model.eval(), scene).eval()
         self._torch = torch
+        if jit:
+            self.model = self._frozen(self.model, manifest)
+
+    def _frozen(self, model, manifest: dict[str, Any]):
+        """TorchScript trace, frozen (constants folded): the eager per-op overhead is most of a small net's
+        time. Same outputs; falls back to eager if tracing fails."""
+        import warnings
+
+        torch = self._torch
+        size = manifest.get("input") or manifest["preprocess"]
+        example = torch.zeros(1, 3, int(size["height"]), int(size["width"]))
+        try:
+            with warnings.catch_warnings(), torch.inference_mode():
+                warnings.simplefilter("ignore")
+                return torch.jit.freeze(torch.jit.trace(model, example, check_trace=False))
+        except Exception as e:  # a model TorchScript cannot trace still runs, just slower
+            logger.warning("torch.jit trace failed (%s); running eager", e)
+            return model
 
     def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         with self._torch.inference_mode():
@@ -124,4 +143,5 @@ def load_runtime(model_dir: Path, manifest: dict[str, Any], scene: str | None = 
         except ModelLoadError as e:
             logger.warning("%s; falling back to torch", e)
     expected = (manifest.get("files", {}).get("weights.pt") or {}).get("sha256") or manifest.get("weights_sha256")
-    return TorchRuntime(manifest, model_dir / "weights.pt", expected, head, conf["torch_threads"])
+    return TorchRuntime(manifest, model_dir / "weights.pt", expected, head, conf["torch_threads"],
+                        conf["torch_jit"])

@@ -19,9 +19,12 @@ def test_onnx_and_torch_agree_to_1e_4(arch, checkpoints, checkpoint_factory, ima
                       preprocess(rng.integers(0, 256, image_bgr.shape, dtype=np.uint8), manifest["preprocess"])])
     t_onnx, q_onnx = load_runtime(ckpt, manifest, conf={"backend": "onnx"}).run(batch)
     t_torch, q_torch = load_runtime(ckpt, manifest, conf={"backend": "torch"}).run(batch)
+    t_eager, q_eager = load_runtime(ckpt, manifest, conf={"backend": "torch", "torch_jit": False}).run(batch)
     assert t_onnx.shape == (2, 3) and q_onnx.shape == (2, 4)
     np.testing.assert_allclose(t_onnx, t_torch, atol=1e-4)
     np.testing.assert_allclose(q_onnx, q_torch, atol=1e-4)
+    np.testing.assert_allclose(t_eager, t_torch, atol=1e-5)  # the frozen TorchScript path changes nothing
+    np.testing.assert_allclose(q_eager, q_torch, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(q_onnx, axis=1), 1.0, atol=1e-5)
     assert (q_onnx[:, 0] >= 0).all() and (q_torch[:, 0] >= 0).all()
 
