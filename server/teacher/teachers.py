@@ -42,7 +42,7 @@ class TeacherResult:
     inliers: int = 0
     inlier_ratio: float = 0.0
     ms: float = 0.0
-    covariance: list | None = None
+    covariance: list | None = None  # 6x6 of cam_from_world, tangent order [rotation (rad), translation (m)]
 
 
 class Teacher(Protocol):
