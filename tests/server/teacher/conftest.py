@@ -1,4 +1,4 @@
-"""Session fixtures: the smoke preset generated once, and a teacher map built from it by the CLI.
+"""Session fixtures: the smoke preset (shared, generated once) and a teacher map built from it by the CLI.
 
 The map leaves out the training scans' held-out frames (``--exclude-heldout``), so those frames are honest
 queries: clean images the map has never seen.
@@ -19,12 +19,9 @@ from server.data.scans import Dataset, load_dataset, split_scan  # noqa: E402
 
 
 @pytest.fixture(scope="session")
-def smoke_dir(tmp_path_factory) -> Path:
-    from server.data.synth import generate
-
-    out = tmp_path_factory.mktemp("smoke")
-    generate("smoke", out, seed=0)
-    return out
+def smoke_dir(smoke_dataset) -> Path:
+    """The shared smoke preset (tests/conftest.py: generated once per generator version, cached)."""
+    return smoke_dataset
 
 
 @pytest.fixture(scope="session")
