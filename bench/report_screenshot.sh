@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Open a demo report in headless Chromium, save a screenshot, and fail if the page logged an error.
+#   bench/report_screenshot.sh demo-data/<run>/report/index.html [out.png] [WIDTHxHEIGHT]
+# Needs chromium (Debian: apt-get install -y chromium). --no-sandbox because CI runs it as root.
+set -euo pipefail
+page=$(realpath "${1:?usage: $0 path/to/index.html [out.png] [1200x1600]}")
+out=$(realpath -m "${2:-screenshot.png}")
+size=${3:-1200x1600}
+browser=$(command -v chromium || command -v chromium-browser || command -v google-chrome || true)
+if [ -z "$browser" ]; then echo "chromium not found (apt-get install -y chromium)" >&2; exit 3; fi
+profile=$(mktemp -d)
+log=$(mktemp)
+trap 'rm -rf "$profile" "$log"' EXIT
+"$browser" --headless --no-sandbox --disable-gpu --no-first-run --disable-background-networking \
+  --disable-component-update --disable-sync --user-data-dir="$profile" --enable-logging=stderr --v=0 \
+  --window-size="${size/x/,}" --screenshot="$out" "file://$page" 2>"$log" >/dev/null || {
+  cat "$log" >&2; echo "chromium failed on $page" >&2; exit 1; }
+# page errors: a resource that did not load, a console error (the report has no scripts)
+if grep -E "ERR_FILE_NOT_FOUND|ERR_[A-Z_]+.*file://|Failed to load resource|Uncaught|CONSOLE.*error" "$log" >&2; then
+  echo "the page logged errors" >&2; exit 1
+fi
+[ -s "$out" ] || { echo "no screenshot written" >&2; exit 1; }
+echo "$out"

@@ -1,0 +1,88 @@
+"""`condo demo --quick` end to end, as a user runs it: real serve + worker processes, SDK clients, report.
+
+The demo runs once per module (a few minutes on 2 cores); each test checks one property of its result.
+The smoke dataset of the session fixture (same preset, same seed 0) is placed in the demo directory first,
+which the demo reuses instead of rendering it again: generation is tested in tests/server/test_synth.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def condo_demo(*args: str, timeout: float = 400) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CONDO_")}
+    env.update({"OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(REPO)})
+    return subprocess.run([sys.executable, "-m", "condo.cli", "demo", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def quick_demo(tmp_path_factory, smoke_dataset) -> dict:
+    data_dir = tmp_path_factory.mktemp("demo") / "run"
+    shutil.copytree(smoke_dataset, data_dir / "dataset")
+    result = condo_demo("--quick", "--data-dir", str(data_dir), "--json")
+    assert result.returncode == 0, f"condo demo --quick failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return json.loads(result.stdout)
+
+
+def test_a_new_version_is_published_and_lowers_the_inference_error(quick_demo):
+    rows = {r["version"]: r for r in quick_demo["table"]}
+    assert max(rows) >= 2, quick_demo["rounds"]
+    assert rows[max(rows)]["inference"]["median_m"] < rows[1]["inference"]["median_m"], quick_demo["table"]
+
+
+def test_every_upload_answered_201_is_in_the_pool(quick_demo):
+    uploads = quick_demo["uploads"]
+    assert uploads["accepted"] > 0
+    assert uploads["sent"] == uploads["pool"], uploads
+    assert uploads["missing"] == 0 and uploads["still_queued"] == 0 and uploads["dropped"] == 0, uploads
+
+
+def test_clients_end_on_the_last_published_version(quick_demo):
+    published = [r for r in quick_demo["rounds"] if r["state"] == "published"]
+    scene = quick_demo["dashboard"]["scenes"][0]
+    assert scene["published_version"] == published[-1]["version"] == max(quick_demo["versions"])
+
+
+def test_services_shut_down_cleanly(quick_demo):
+    assert quick_demo["exit_codes"] == {"worker": 0, "serve": 0}
+    for worker in quick_demo["dashboard"]["workers"]:
+        with pytest.raises(ProcessLookupError):
+            os.kill(worker["pid"], 0)
+
+
+def test_the_demo_directory_is_kept_with_its_report(quick_demo):
+    data_dir = Path(quick_demo["data_dir"])
+    assert (data_dir / "server" / "condo.db").is_file()
+    report = Path(quick_demo["report"])
+    page = report.read_text()
+    for plot in quick_demo["plots"]:
+        assert (report.parent / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f'src="{plot}"' in page
+    assert json.loads((report.parent / "dashboard.json").read_text())["scenes"][0]["scene"] == quick_demo["scene"]
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="chromium not installed (apt-get install -y chromium)")
+def test_the_report_opens_in_headless_chromium_without_errors(quick_demo, tmp_path):
+    out = tmp_path / "report.png"
+    result = subprocess.run(["bash", str(REPO / "bench" / "report_screenshot.sh"), quick_demo["report"], str(out)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_used_demo_directory_is_refused_with_a_clear_message(tmp_path):
+    (tmp_path / "server").mkdir()
+    result = condo_demo("--quick", "--data-dir", str(tmp_path), timeout=60)
+    assert result.returncode == 2
+    assert "already holds a demo run" in result.stderr
