@@ -36,7 +36,7 @@ default_conf: dict[str, Any] = {
     "weight_decay": 1e-4,
     "jitter": 0.3,
     "seed": 0,
-    "threads": 2,
+    "threads": 1,              # torch intra-op threads; 2 spin-wait badly when the cores are shared (worker, CI)
     "onnx": True,
 }
 

@@ -31,7 +31,7 @@ default_conf: dict[str, Any] = {
     "arch": "posenet",
     "backbone": "small",      # "small" (scratch), "lite0" (ImageNet weights), "auto" (lite0 if installed)
     "pretrained": True,       # load ImageNet weights when the backbone has them
-    "scene": None,            # which scene of the dataset; None: the first
+    "scene": None,            # one scene of the dataset; None: the first (posenet) or all (posetransformer)
     "batch_size": 32,
     "lr": 1e-3,
     "weight_decay": 1e-4,
@@ -46,7 +46,7 @@ default_conf: dict[str, Any] = {
     "s_r": -3.0,
     "seed": 0,
     "split_seed": 0,          # the held-out protocol's seed
-    "threads": 2,
+    "threads": 1,              # torch intra-op threads; 2 spin-wait badly when the cores are shared (worker, CI)
     "onnx": True,
     "preprocess": default_preprocess,
 }
@@ -139,13 +139,20 @@ def train_samples(samples: list[Sample], validation: list, out_dir: Path, conf: 
 
 def train_model(dataset: Dataset, arch: str, out_dir: Path, conf: dict[str, Any] | None = None,
                 progress: Callable[[int, int, dict], None] | None = None) -> dict:
-    """Train-only: the training scans' learnable frames (held-out and validation chunks excluded)."""
+    """Train-only: the training scans' learnable frames (held-out and validation chunks excluded).
+
+    posenet learns one scene (``conf["scene"]``, default the first); posetransformer learns every scene
+    of the dataset, one head each, unless a scene is named.
+    """
     conf = {**(conf or {}), "arch": arch}
-    scene = conf.get("scene") or dataset.scenes[0]
+    if conf.get("scene"):
+        scenes = [conf["scene"]]
+    else:
+        scenes = dataset.scenes if arch == "posetransformer" else dataset.scenes[:1]
     split_seed = conf.get("split_seed", 0)
-    learn = [f for scan in dataset.by_role("train", scene) for f in split_scan(scan, split_seed)[0]]
+    learn = [f for scene in scenes for scan in dataset.by_role("train", scene) for f in split_scan(scan, split_seed)[0]]
     if not learn:
-        raise ValueError(f"dataset {dataset.root} has no training scans for scene {scene!r}")
+        raise ValueError(f"dataset {dataset.root} has no training scans for scene(s) {scenes}")
     train_frames, validation = split_validation(learn, split_seed)
     return train_samples(samples_from_frames(train_frames), validation, out_dir, conf, progress,
-                         dataset=str(dataset.root), scene=scene)
+                         dataset=str(dataset.root))

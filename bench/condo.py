@@ -1,0 +1,357 @@
+"""`condo bench condo`: the paper's protocol end to end, ConDo next to Train-only and Re-train with GT.
+
+Inference scans are revealed one at a time; each reveal is labelled by the teacher (accepted labels
+only) and followed by one budgeted round. Every stage is cached under ``--work`` (a rerun with the same
+settings only redoes what is missing), so a sweep reuses the Train-only model, the map and the labels.
+
+Sweeps (``--sweep``): ``budget`` (1, 1/2, 1/4, 1/8, 1/100 of the budget, ConDo vs Re-train with GT at
+equal iterations: paper Table 4), ``teacher`` (hloc, retrieval, noisy-gt, gt: Table 5) and ``replay``
+(a reservoir of 10/25/50/100 % of all data seen: Fig. 6).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import cv2
+import typer
+
+from condo.commands.errors import fail
+from condo.commands.progress import console, progress_bar
+
+logger = logging.getLogger(__name__)
+
+PRESETS = ("office-loop", "neighborhood", "pose-change", "demo", "smoke")
+BUDGETS = (1.0, 0.5, 0.25, 0.125, 0.01)
+TEACHERS = ("hloc", "retrieval", "noisy-gt", "gt")
+REPLAY_FRACTIONS = (0.1, 0.25, 0.5, 1.0)
+KEYS = ("median_m", "median_deg", "mean_m", "mean_deg")
+
+
+def _errors(evaluation: dict) -> dict:
+    return {role: {k: evaluation[role][k] for k in KEYS} for role in ("train", "inference")}
+
+
+class Bench:
+    """One benchmark setting: a dataset, an architecture, a work directory of cached stages."""
+
+    def __init__(self, data_dir: Path, work: Path, arch: str, seed: int, train_conf: dict, quiet: bool):
+        from server.data.scans import load_dataset
+
+        self.dataset = load_dataset(data_dir)
+        self.work, self.arch, self.seed, self.quiet = work, arch, seed, quiet
+        self.train_conf = {"seed": seed, "split_seed": seed, **train_conf}
+        self.work.mkdir(parents=True, exist_ok=True)
+        self.seconds: dict[str, float] = {}
+
+    # --- data -------------------------------------------------------------------------------------------
+    def scenes(self) -> list[str]:
+        return self.dataset.scenes if self.arch == "posetransformer" else self.dataset.scenes[:1]
+
+    def learn_and_heldout(self, scan):
+        from server.data.scans import split_scan
+
+        return split_scan(scan, self.seed)
+
+    def labelled(self):
+        from server.training.samples import samples_from_frames
+
+        return samples_from_frames([f for s in self.dataset.scans if s.role == "train" and s.scene in self.scenes()
+                                    for f in self.learn_and_heldout(s)[0]])
+
+    def inference_scans(self):
+        return [s for s in self.dataset.scans if s.role == "inference" and s.scene in self.scenes()]
+
+    # --- stages -----------------------------------------------------------------------------------------
+    @contextmanager
+    def timer(self, name: str):
+        started = time.time()
+        yield
+        self.seconds[name] = round(self.seconds.get(name, 0.0) + time.time() - started, 1)
+
+    def train_only(self) -> Path:
+        from server.training.train import train_model
+
+        out = self.work / self.arch / "train_only"
+        if not (out / "manifest.json").is_file():
+            with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"), not self.quiet) as update:
+                conf = {**self.train_conf, "scene": None if self.arch == "posetransformer" else self.scenes()[0]}
+                with self.timer("train_only"):
+                    train_model(self.dataset, self.arch, out, conf, update)
+        return out
+
+    def teacher_labels(self, teacher: str, noise: dict | None = None) -> dict[str, list]:
+        """Accepted teacher labels of each inference scan's learnable frames, cached as JSON."""
+        from server.teacher.teachers import build_map, load_teacher
+        from server.training.samples import Sample
+        from shared.geometry import Pose
+
+        cache = self.work / f"labels-{teacher}.json"
+        if not cache.is_file():
+            labels: dict[str, list] = {}
+            for scene in self.scenes():
+                teacher_conf = {"allow_ground_truth": True, **(noise or {})} if "gt" in teacher else {}
+                map_path = None
+                if teacher in ("hloc", "retrieval"):
+                    map_path = self.work / f"map-{scene}.npz"
+                    if not map_path.is_file():
+                        with progress_bar(f"map {scene}", None, not self.quiet) as update, self.timer("map"):
+                            build_map(self.dataset, map_path, scene, progress=update)
+                model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
+                for scan in [s for s in self.inference_scans() if s.scene == scene]:
+                    learn, _ = self.learn_and_heldout(scan)
+                    rows = []
+                    with progress_bar(f"label {scan.name} ({teacher})", len(learn), not self.quiet) as update:
+                        for i, frame in enumerate(learn):
+                            image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
+                            with self.timer("teacher"):
+                                result = model.localize(image, self.dataset.intrinsics, frame)
+                            rows.append({"frame": frame.index, "accepted": result.accepted, "reason": result.reason,
+                                         "t": result.pose.t.tolist() if result.accepted else None,
+                                         "q": result.pose.q.tolist() if result.accepted else None})
+                            update(i + 1, len(learn))
+                    labels[scan.name] = rows
+            cache.write_text(json.dumps(labels))
+        raw = json.loads(cache.read_text())
+        out = {}
+        for scan in self.inference_scans():
+            frames = {f.index: f for f in scan.frames}
+            out[scan.name] = [Sample(frames[r["frame"]].image_path, Pose(r["t"], r["q"]), scan.scene, "teacher")
+                              for r in raw[scan.name] if r["accepted"]]
+        return out
+
+    def evaluate(self, ckpt: Path) -> dict:
+        from server.training.evaluate import evaluate_dataset
+        from shared.checkpoint import load_checkpoint
+
+        model, manifest = load_checkpoint(ckpt)
+        return evaluate_dataset(model, self.dataset, manifest["preprocess"], self.seed, scenes=self.scenes())
+
+    def condo(self, tag: str, labels: dict[str, list], multiplier: float = 1.0,
+              replay_fraction: float | None = None) -> dict[str, Any]:
+        """One round per revealed inference scan; evaluation after each (paper Fig. 7)."""
+        from server.training.replay import ReservoirBuffer
+        from server.training.rounds import run_round
+
+        parent = self.train_only()
+        labelled, pool = self.labelled(), []
+        buffer = None
+        if replay_fraction is not None:
+            buffer = ReservoirBuffer(fraction=replay_fraction, seed=self.seed)
+            buffer.update(labelled)
+        rounds = [{"round": 0, "scan": None, "iterations": 0, "evaluation": self.evaluate(parent)}]
+        for k, scan in enumerate(self.inference_scans(), start=1):
+            new = labels[scan.name]
+            out = self.work / self.arch / tag / f"round-{k}"
+            if buffer is not None:
+                buffer.update(new)
+                data, extra = list(buffer.items), []
+            else:
+                pool = pool + new
+                data, extra = labelled, pool
+            if not (out / "manifest.json").is_file():
+                with progress_bar(f"ConDo {tag} round {k} ({scan.name})", None, not self.quiet) as update:
+                    conf = {"budget_multiplier": multiplier, "seed": self.seed + k,
+                            "threads": self.train_conf.get("threads", 1)}
+                    with self.timer(tag):
+                        run_round(parent, data, extra, len(new), out, conf, update)
+            manifest = json.loads((out / "manifest.json").read_text())
+            rounds.append({"round": k, "scan": scan.name, "num_new": len(new),
+                           "iterations": manifest["iterations"], "evaluation": self.evaluate(out)})
+            parent = out
+        return {"final": parent, "rounds": rounds, "iterations": sum(r["iterations"] for r in rounds)}
+
+    def retrain(self, tag: str, samples: list, conf: dict) -> Path:
+        """From scratch on S ∪ Δ; validation carved out of every scan's learnable frames."""
+        from server.data.scans import split_validation
+        from server.training.train import train_samples
+
+        out = self.work / self.arch / tag
+        if not (out / "manifest.json").is_file():
+            frames = {s.image_path: s for s in samples}
+            learn = [f for scan in self.dataset.scans if scan.scene in self.scenes()
+                     for f in self.learn_and_heldout(scan)[0] if f.image_path in frames]
+            train_frames, validation = split_validation(learn, self.seed)
+            keep = {f.image_path for f in train_frames}
+            train_set = [s for s in samples if s.image_path in keep]
+            with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:
+                with self.timer(tag):
+                    train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch}, update)
+        return out
+
+    def ground_truth_pool(self) -> list:
+        from server.training.samples import samples_from_frames
+
+        return samples_from_frames([f for s in self.inference_scans() for f in self.learn_and_heldout(s)[0]])
+
+
+def plot_rounds(result: dict, path: Path) -> None:
+    """Held-out median position error of every scan after each round (paper Fig. 7)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rounds = result["rounds"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for scan in rounds[0]["evaluation"]["scans"]:
+        role = rounds[0]["evaluation"]["scans"][scan]["role"]
+        ys = [r["evaluation"]["scans"][scan]["median_m"] for r in rounds]
+        ax.plot(range(len(rounds)), ys, marker="o", linestyle="-" if role == "inference" else "--",
+                label=f"{scan} ({role})")
+    ax.set_xticks(range(len(rounds)), ["Train-only"] + [f"after {r['scan']}" for r in rounds[1:]], fontsize=8)
+    ax.set_yscale("log")
+    ax.set_ylabel("held-out median position error (m)")
+    ax.set_title("ConDo: error per scan after each round")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_trajectories(bench: Bench, checkpoints: dict[str, Path], path: Path) -> None:
+    """Top-down held-out trajectories of the inference scans, predicted vs true (paper Fig. 5)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from server.training.evaluate import predict
+    from shared.checkpoint import load_checkpoint
+
+    scans = bench.inference_scans()
+    fig, axes = plt.subplots(1, len(scans), figsize=(4.2 * len(scans), 4.2), squeeze=False)
+    models = {name: load_checkpoint(p) for name, p in checkpoints.items()}
+    for ax, scan in zip(axes[0], scans, strict=True):
+        _, held = bench.learn_and_heldout(scan)
+        true = np.stack([f.pose.t for f in held])
+        ax.scatter(true[:, 0], true[:, 1], s=10, c="k", label="true")
+        for name, (model, manifest) in models.items():
+            t, _ = predict(model, held, manifest["preprocess"])
+            ax.scatter(t[:, 0], t[:, 1], s=8, label=name, alpha=0.7)
+        ax.set_title(scan.name + (f": {scan.description}" if scan.description else ""), fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def print_table(result: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"held-out error, {result['preset']} / {result['arch']} (seed {result['seed']})")
+    for col in ("method", "train median m / °", "train mean m / °", "inference median m / °",
+                "inference mean m / °", "iterations"):
+        table.add_column(col)
+    for name in ("train_only", "condo", "retrain_gt"):
+        e = result[name]
+        cells = [f"{e[r]['median_m']:.2f} / {e[r]['median_deg']:.1f}" if s == "median" else
+                 f"{e[r]['mean_m']:.2f} / {e[r]['mean_deg']:.1f}" for r in ("train", "inference")
+                 for s in ("median", "mean")]
+        table.add_row(name, *cells, str(result["iterations"].get(name, 0)))
+    imp = result["improvement"]
+    table.add_row("improvement (Train-only / ConDo)", *(f"{imp[r][k]:.1f}x" for r in ("train", "inference")
+                                                        for k in ("median_m", "mean_m")), "")
+    console.print(table)
+
+
+def _ratio(a: dict, b: dict) -> dict:
+    return {role: {k: a[role][k] / max(b[role][k], 1e-9) for k in KEYS} for role in ("train", "inference")}
+
+
+def command(
+    preset: str = typer.Option("office-loop", help="synthetic preset: " + " | ".join(PRESETS)),
+    arch: str = typer.Option("posenet", help="posenet | posetransformer"),
+    data: Path = typer.Option(None, "--data", help="any dataset in the 7-Scenes layout with scan roles instead"),
+    seed: int = typer.Option(0, help="seed of the data, the held-out split and training"),
+    teacher: str = typer.Option("hloc", help="teacher for the main table: " + " | ".join(TEACHERS)),
+    sweep: str = typer.Option(None, help="also run a sweep: budget | teacher | replay"),
+    work: Path = typer.Option(Path("runs/bench"), help="cache of every stage"),
+    max_iters: int = typer.Option(6000, help="iteration cap of the from-scratch trainings"),
+    backbone: str = typer.Option("small", help="small | lite0 | auto"),
+    threads: int = typer.Option(1, help="torch threads for training (2 only on otherwise idle cores)"),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Train-only vs ConDo vs Re-train with GT on held-out frames (paper Tables 1-2), with plots."""
+    from server.data.synth import generate
+
+    if arch not in ("posenet", "posetransformer"):
+        fail(f"unknown arch {arch!r}")
+    if teacher not in TEACHERS:
+        fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
+    if sweep not in (None, "budget", "teacher", "replay"):
+        fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
+    if data is None:
+        if preset not in PRESETS:
+            fail(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        data = work / "data" / f"{preset}-seed{seed}"
+        if not (data / "condo.json").is_file():
+            with progress_bar(f"synth {preset}", None, not as_json) as update:
+                generate(preset, data, seed=seed, progress=lambda d, t: update(d, t))
+        name = preset
+    else:
+        if not data.is_dir():
+            fail(f"{data} is not a directory")
+        name = data.name
+    logging.basicConfig(level=logging.WARNING)
+    started = time.time()
+    bench = Bench(data, work / f"{name}-seed{seed}", arch, seed,
+                  {"max_iters": max_iters, "backbone": backbone, "threads": threads}, quiet=as_json)
+    train_only = bench.train_only()
+    labels = bench.teacher_labels(teacher)
+    condo = bench.condo(f"condo-{teacher}", labels)
+    retrain_gt = bench.retrain("retrain_gt", bench.labelled() + bench.ground_truth_pool(), {})
+    result: dict[str, Any] = {
+        "preset": name, "arch": arch, "seed": seed, "teacher": teacher,
+        "train_only": _errors(condo["rounds"][0]["evaluation"]),
+        "condo": _errors(condo["rounds"][-1]["evaluation"]),
+        "retrain_gt": _errors(bench.evaluate(retrain_gt)),
+        "iterations": {"train_only": json.loads((train_only / "manifest.json").read_text())["iterations_run"],
+                       "condo": condo["iterations"],
+                       "retrain_gt": json.loads((retrain_gt / "manifest.json").read_text())["iterations_run"]},
+        "budget_b": json.loads((train_only / "manifest.json").read_text())["budget_b"],
+        "teacher_accepted": {s: len(v) for s, v in labels.items()},
+        "rounds": [{k: r[k] for k in ("round", "scan", "iterations")} | {"num_new": r.get("num_new", 0)} |
+                   {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
+                   for r in condo["rounds"]],
+    }
+    result["improvement"] = _ratio(result["train_only"], result["condo"])
+    plots = bench.work / bench.arch
+    plot_rounds(condo, plots / "rounds.png")
+    plot_trajectories(bench, {"Train-only": train_only, "ConDo": condo["final"]}, plots / "trajectories.png")
+    result["plots"] = [str(plots / "rounds.png"), str(plots / "trajectories.png")]
+
+    if sweep == "budget":
+        result["budget_sweep"] = []
+        for m in BUDGETS:
+            run = bench.condo(f"condo-{teacher}-budget{m:g}", labels, multiplier=m)
+            equal = bench.retrain(f"retrain_gt-{run['iterations']}it", bench.labelled() + bench.ground_truth_pool(),
+                                  {"max_iters": run["iterations"], "early_stop": False})
+            result["budget_sweep"].append({"budget": m, "iterations": run["iterations"],
+                                           "condo": _errors(run["rounds"][-1]["evaluation"]),
+                                           "retrain_gt": _errors(bench.evaluate(equal))})
+    elif sweep == "teacher":
+        result["teacher_sweep"] = {}
+        for kind in TEACHERS:
+            noise = {"sigma_m": 0.3, "sigma_deg": 1.5} if kind == "noisy-gt" else None
+            run = bench.condo(f"condo-{kind}", bench.teacher_labels(kind, noise))
+            result["teacher_sweep"][kind] = _errors(run["rounds"][-1]["evaluation"])
+    elif sweep == "replay":
+        result["replay_sweep"] = {}
+        for f in REPLAY_FRACTIONS:
+            run = bench.condo(f"condo-{teacher}-replay{f:g}", labels, replay_fraction=f)
+            result["replay_sweep"][f"{f:g}"] = _errors(run["rounds"][-1]["evaluation"])
+    result["seconds"] = {**bench.seconds, "total": round(time.time() - started, 1)}
+    (bench.work / bench.arch / "result.json").write_text(json.dumps(result, indent=2))
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+        console.print(f"plots: {', '.join(result['plots'])}")
