@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-DEFAULT_DATA = Path("/tmp/condo-data/office-loop")
+DEFAULT_DATA = Path("runs/bench/data/office-loop-seed0")  # shared with `condo bench condo`
 OPEN_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
              "min_inlier_ratio": 0.0, "max_position_std_m": None}
 SWEEP_MIN_INLIERS = (0, 10, 15, 20, 25, 30, 40, 60)
