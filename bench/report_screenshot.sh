@@ -15,8 +15,8 @@ trap 'rm -rf "$profile" "$log"' EXIT
   --disable-component-update --disable-sync --user-data-dir="$profile" --enable-logging=stderr --v=0 \
   --window-size="${size/x/,}" --screenshot="$out" "file://$page" 2>"$log" >/dev/null || {
   cat "$log" >&2; echo "chromium failed on $page" >&2; exit 1; }
-# page errors: a resource that did not load, a console error (the report has no scripts)
-if grep -E "ERR_FILE_NOT_FOUND|ERR_[A-Z_]+.*file://|Failed to load resource|Uncaught|CONSOLE.*error" "$log" >&2; then
+# page errors: an image that did not load (the report logs "report error: ..."), a script error
+if grep -E "report error|Uncaught|ERR_FILE_NOT_FOUND" "$log" >&2; then
   echo "the page logged errors" >&2; exit 1
 fi
 [ -s "$out" ] || { echo "no screenshot written" >&2; exit 1; }

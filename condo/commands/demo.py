@@ -31,7 +31,7 @@ def demo(
         fail(f"--data-dir {data_dir} is not a directory")
     try:
         summary = run_demo(data_dir, quick=quick, seed=seed, console=console, quiet=as_json)
-    except (DemoError, ServiceError, ValueError) as e:
+    except (DemoError, ServiceError) as e:
         fail(f"demo failed: {e} (demo directory kept: {data_dir.resolve()})")
     except KeyboardInterrupt:
         typer.secho(f"interrupted (demo directory kept: {data_dir.resolve()})", fg="red", err=True)

@@ -109,7 +109,9 @@ def plot_trajectories(dataset, evaluations: dict[int, dict[str, Any]], path: Pat
     for ax, scan in zip(axes[0], scans, strict=False):
         _, held = split_scan(scan, split_seed)
         true = np.stack([f.pose.t for f in held])
-        ax.plot(true[:, 0], true[:, 1], "k.", markersize=6, label="true")
+        whole = np.stack([f.pose.t for f in scan.frames])
+        ax.plot(whole[:, 0], whole[:, 1], "-", color="0.8", linewidth=1, label="whole scan")
+        ax.plot(true[:, 0], true[:, 1], "k.", markersize=6, label="held out (true)")
         for version, style in zip(shown, ("x", "o"), strict=False):
             t = np.asarray(evaluations[version]["predicted_t"][scan.name])
             ax.plot(t[:, 0], t[:, 1], style, markersize=5, alpha=0.8,
@@ -130,7 +132,8 @@ def plot_trajectories(dataset, evaluations: dict[int, dict[str, Any]], path: Pat
 
 
 def write_html(summary: dict[str, Any], report_dir: Path) -> Path:
-    """index.html: the table, the plots, the rounds and the dashboard JSON (static, no scripts)."""
+    """index.html: the table, the plots, the rounds and the dashboard JSON (static; a plot that does not load
+    logs a console error, which bench/report_screenshot.sh checks)."""
     esc = html.escape
     rows = summary["table"]
     head = "".join(f"<th>{h}</th>" for h in ("version", "train median", "train mean", "inference median",
@@ -142,8 +145,9 @@ def write_html(summary: dict[str, Any], report_dir: Path) -> Path:
         f"<tr><td>{esc(str(r.get('scan')))}</td><td>{r.get('id')}</td><td>{esc(str(r.get('state')))}</td>"
         f"<td>{r.get('num_new')}</td><td>{r.get('iterations')}</td><td>{esc(str(r.get('version')))}</td>"
         f"<td>{esc(str(r.get('reason', '')))}</td></tr>" for r in summary["rounds"])
-    plots = "".join(f'<figure><img src="{esc(p)}" alt="{esc(p)}"><figcaption>{esc(p)}</figcaption></figure>'
-                    for p in summary["plots"])
+    on_error = "console.error('report error: cannot load ' + this.src)"
+    plots = "".join(f'<figure><img src="{esc(p)}" alt="{esc(p)}" onerror="{on_error}">'
+                    f'<figcaption>{esc(p)}</figcaption></figure>' for p in summary["plots"])
     dashboard = esc(json.dumps(summary["dashboard"], indent=2))
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>condo demo report</title>

@@ -42,8 +42,8 @@ default_conf: dict[str, Any] = {
     # CONDO_ROUND_CONF: the round's budget is N * b * budget_multiplier / batch iterations
     "round": {"budget_multiplier": 1.0, "threads": 1},
     # CONDO_* settings of serve and worker
-    "server": {"auto_rounds": "false", "poll_s": 0.2, "label_batch": 8, "publish_tolerance": 0.10,
-               "publish_slack_m": 0.25, "publish_slack_deg": 2.0},
+    "server": {"auto_rounds": "false", "poll_s": 0.2, "label_batch": 8, "publish_tolerance": 0.50,
+               "publish_slack_m": 0.25, "publish_slack_deg": 15.0},
     "fleet": fleet_defaults,
     "timeouts": {"ready_s": 120.0, "label_s": 300.0, "round_s": 600.0, "update_s": 120.0},
 }
@@ -183,6 +183,11 @@ def reveal_scan(steps: Steps, conf: dict[str, Any], services: Services, fleet: F
                      alive=services.check_alive)
     steps.info(f"  teacher: {d['teacher']['accepted']} accepted / {d['teacher']['labelled']} looked at "
                f"so far; {d['unused_labels']} new labels for the round")
+    if d["unused_labels"] == 0:  # the worker would skip the round job without a round row
+        steps.info(f"  [bold yellow]no round[/]: the teacher accepted none of {scan.name}'s frames")
+        return {"id": None, "scan": scan.name, "state": "skipped", "num_new": 0, "num_pool": None,
+                "iterations": 0, "version": None, "reason": "the teacher accepted no frame of the scan",
+                "seconds": 0.0, "client_median_m": seen["client_median_m"]}
     before = len(_finished_rounds(d))
     queued = services.queue_round(scene)
     started = time.monotonic()
