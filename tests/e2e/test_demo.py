@@ -39,6 +39,11 @@ def test_a_new_version_is_published(quick_demo):
     assert max(quick_demo["versions"]) >= 2, quick_demo["rounds"]
 
 
+def test_the_new_version_lowers_the_inference_error(quick_demo):
+    rows = {r["version"]: r for r in quick_demo["table"]}
+    assert rows[max(rows)]["inference"]["median_m"] < rows[1]["inference"]["median_m"], quick_demo["table"]
+
+
 def test_every_upload_answered_201_is_in_the_pool(quick_demo):
     uploads = quick_demo["uploads"]
     assert uploads["accepted"] > 0

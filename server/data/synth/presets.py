@@ -23,28 +23,32 @@ def _scan(role, cond, traj, desc, frames):
 
 
 PRESETS: dict[str, dict] = {
+    # smoke and demo cover 40 % of the loop with the same frame count as a long scan would use for all of
+    # it: dense enough that a held-out chunk is a few metres of trajectory, not a corner the APR never saw,
+    # so what a round changes is measurable at test and demo sizes
     "smoke": {
         "scenes": {"smoke": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},
         "scans": [
-            ("smoke", _scan("train", C(weather="sunny"), {}, "spring, sunny", 64)),
-            ("smoke", _scan("train", C(weather="overcast"), {"lane_offset_m": 0.5, "start_frac": 0.02},
-                            "spring, overcast", 64)),
-            ("smoke", _scan("inference", C(season="winter", weather="snow", sun_elevation_deg=25, occluders=4),
-                            {"lane_offset_m": -0.8, "yaw_offset_deg": 8, "start_frac": 0.01},
-                            "winter, snow, occluders", 64)),
+            ("smoke", _scan("train", C(weather="sunny"), {"coverage": 0.4}, "spring, sunny", 64)),
+            ("smoke", _scan("train", C(weather="overcast"), {"coverage": 0.4, "lane_offset_m": 0.5,
+                                                               "start_frac": 0.005}, "spring, overcast", 64)),
+            ("smoke", _scan("inference", C(season="summer", time="morning", weather="sunny", exposure=2.2),
+                            {"coverage": 0.4, "lane_offset_m": -0.6, "yaw_offset_deg": 6, "start_frac": 0.003},
+                            "summer, over-exposed morning", 64)),
         ],
     },
     "demo": {
         "scenes": {"demo": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},
         "scans": [
-            ("demo", _scan("train", C(weather="sunny"), {}, "spring, sunny", 96)),
-            ("demo", _scan("train", C(weather="overcast"), {"lane_offset_m": 0.6, "start_frac": 0.02},
-                           "spring, overcast", 96)),
-            ("demo", _scan("inference", C(time="night", occluders=4), {"lane_offset_m": -0.7, "yaw_offset_deg": 10},
-                           "spring, night", 96)),
+            ("demo", _scan("train", C(weather="sunny"), {"coverage": 0.4}, "spring, sunny", 96)),
+            ("demo", _scan("train", C(weather="overcast"), {"coverage": 0.4, "lane_offset_m": 0.6,
+                                                              "start_frac": 0.005}, "spring, overcast", 96)),
+            ("demo", _scan("inference", C(season="summer", time="morning", weather="sunny", exposure=2.2),
+                           {"coverage": 0.4, "lane_offset_m": -0.6, "yaw_offset_deg": 6, "start_frac": 0.003},
+                           "summer, over-exposed morning", 96)),
             ("demo", _scan("inference", C(season="winter", weather="snow", sun_elevation_deg=25, occluders=6,
                                      construction=["billboard"]),
-                           {"lane_offset_m": 1.0, "yaw_offset_deg": -8, "start_frac": 0.01},
+                           {"coverage": 0.4, "lane_offset_m": 1.0, "yaw_offset_deg": -8, "start_frac": 0.004},
                            "winter, snow, occluders, billboard", 96)),
         ],
     },
@@ -103,9 +107,11 @@ PRESETS: dict[str, dict] = {
                             "inner lane, ccw, overcast", 240)),
             ("block", _scan("inference", C(weather="sunny", sun_elevation_deg=30),
                             {"lane_offset_m": 1.7, "reverse": True}, "outer lane, reversed direction", 240)),
-            ("block", _scan("inference", C(weather="overcast"), {"lane_offset_m": 0.0, "height_m": 3.0, "pitch_deg": -8},
+            ("block", _scan("inference", C(weather="overcast"),
+                            {"lane_offset_m": 0.0, "height_m": 3.0, "pitch_deg": -8},
                             "centre line, 3 m high", 240)),
-            ("room", _scan("train", C(weather="overcast", sun_elevation_deg=80), {"pitch_deg": -5, "yaw_offset_deg": 25},
+            ("room", _scan("train", C(weather="overcast", sun_elevation_deg=80),
+                           {"pitch_deg": -5, "yaw_offset_deg": 25},
                            "room, ccw looking outward", 240)),
             ("room", _scan("train", C(weather="overcast", sun_elevation_deg=80),
                            {"pitch_deg": -5, "yaw_offset_deg": 25, "lane_offset_m": 0.3, "start_frac": 0.01},
