@@ -12,10 +12,8 @@ import pytest
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
-# tiny input and few iterations: a real but cheap Train-only model (about a minute on one core)
-SMOKE_PREPROCESS = {"width": 96, "height": 72, "mean": [127.0] * 3, "std": [128.0] * 3}
-SMOKE_TRAIN_CONF = {"max_iters": 600, "batch_size": 16, "eval_every": 100, "patience": 3, "onnx": True,
-                    "preprocess": SMOKE_PREPROCESS}
+# few iterations at the default 160x120 input: a real but cheap Train-only model (about a minute on one core)
+SMOKE_TRAIN_CONF = {"max_iters": 500, "batch_size": 16, "eval_every": 100, "patience": 3, "onnx": True}
 
 
 def _generator_fingerprint() -> str:

@@ -11,7 +11,7 @@ def test_loss_matches_the_formula_with_initial_weights():
     q, q_true = torch.tensor([[1.0, 0.0, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, 0.0, 2.0]])
     value, _ = loss(t, q, t_true, q_true)
     expected = 3.0 * math.exp(-0.5) + 0.5 + math.sqrt(2.0) * math.exp(2.0) - 2.0  # q* normalised to (0,0,0,1)
-    assert math.isclose(float(value), expected, rel_tol=1e-6)
+    assert math.isclose(value.item(), expected, rel_tol=1e-6)
 
 
 def test_position_error_is_measured_in_the_heads_normalised_units():
@@ -19,7 +19,7 @@ def test_position_error_is_measured_in_the_heads_normalised_units():
     t, t_true = torch.tensor([[10.0, 0.0, 0.0]]), torch.zeros(1, 3)
     q = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
     value, _ = loss(t, q, t_true, q, position_scale=torch.tensor([[10.0]]))
-    assert math.isclose(float(value), 1.0, rel_tol=1e-6)
+    assert math.isclose(value.item(), 1.0, rel_tol=1e-6)
 
 
 def test_loss_weights_are_learnable():

@@ -11,7 +11,7 @@ from shared.preprocess import preprocess
 
 
 def test_short_training_beats_the_mean_pose_baseline_by_a_wide_margin(smoke_dataset, smoke_checkpoint):
-    """On held-out chunks (8 consecutive frames, ~12 m of trajectory unseen), not on the frames it fitted."""
+    """On held-out chunks (8 consecutive frames of trajectory never seen), not on the frames it fitted."""
     dataset = load_dataset(smoke_dataset)
     learn = [f for s in dataset.by_role("train") for f in split_scan(s)[0]]
     held = [f for s in dataset.by_role("train") for f in split_scan(s)[1]]
@@ -24,7 +24,7 @@ def test_short_training_beats_the_mean_pose_baseline_by_a_wide_margin(smoke_data
 
 def test_manifest_records_the_budget_from_the_iterations_to_converge(smoke_checkpoint):
     manifest = read_manifest(smoke_checkpoint)
-    assert 0 < manifest["iterations"] <= manifest["iterations_run"] <= 600
+    assert 0 < manifest["iterations"] <= manifest["iterations_run"] <= 500
     assert manifest["budget_b"] == manifest["iterations"] * manifest["batch_size"] / manifest["num_labelled"]
 
 
