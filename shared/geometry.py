@@ -147,7 +147,7 @@ def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 
 def project(pose: Pose, K: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates (COLMAP: pixel centres at +0.5) and depths of world points."""
+    """Pixel coordinates (in K's convention; ours puts pixel centres at +0.5) and depths of world points."""
     P = pose.world_to_cam_matrix()
     x_cam = points_world @ P[:, :3].T + P[:, 3]
     uv = x_cam @ K.T

@@ -79,21 +79,13 @@ class Trainer:
         torch.save(self.state_dict(), Path(ckpt_dir) / TRAINER_STATE)
 
     def load_state(self, ckpt_dir: Path) -> bool:
+        """Loss weights and optimizer state of the parent; call before adding new scene heads."""
         path = Path(ckpt_dir) / TRAINER_STATE
         if not path.is_file():
             return False
         state = torch.load(path, map_location="cpu", weights_only=True)
         self.loss.load_state_dict(state["loss"])
-        saved_groups = len(state["optimizer"]["param_groups"])
-        current = self.optimizer.param_groups
-        if saved_groups < len(current):  # heads added since: load the saved prefix, keep the new ones
-            extra = current[saved_groups:]
-            self.optimizer = torch.optim.AdamW(self._param_groups()[:saved_groups], lr=self.conf["lr"])
-            self.optimizer.load_state_dict(state["optimizer"])
-            for g in extra:
-                self.optimizer.add_param_group({k: v for k, v in g.items() if k != "initial_lr"})
-        else:
-            self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(state["optimizer"])
         return True
 
     # --- one step -------------------------------------------------------------------------------------

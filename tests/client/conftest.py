@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from condo.demo.services import free_port  # noqa: F401  (re-exported for the tests)
 from shared.checkpoint import save_checkpoint
 from shared.models.apr import build_model
 from shared.preprocess import default_conf
@@ -65,12 +66,6 @@ TOKEN = "client-token"
 SERVER_SCENE = "lab"
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class LiveServer:

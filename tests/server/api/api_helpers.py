@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import socket
-
 import cv2
 import numpy as np
+
+from condo.demo.services import free_port  # noqa: F401  (re-exported for the tests)
 
 CLIENT, ADMIN = "client-token-1", "admin-token-1"
 
@@ -21,7 +21,3 @@ def encode(ext: str, width: int = 64, height: int = 48, seed: int = 0) -> bytes:
     return buf.tobytes()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

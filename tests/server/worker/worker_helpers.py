@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from condo.demo.services import free_port, wait_for  # noqa: F401  (re-exported for the tests)
 
 REPO = Path(__file__).resolve().parents[3]
 CLIENT, ADMIN = "client-e2e", "admin-e2e"
@@ -44,19 +44,3 @@ def stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
-    """Poll a cross-process condition until it holds (returns its value) or the deadline passes."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(interval)
