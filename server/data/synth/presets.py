@@ -12,13 +12,18 @@ from .conditions import make as C
 
 INTRINSICS = {"width": 320, "height": 240, "fx": 260.0, "fy": 260.0, "cx": 160.0, "cy": 120.0}
 
+# Full-loop scans: 720 frames over a ~105 m loop is a frame every ~0.15 m (a walking camera at ~10 Hz), so
+# a held-out 16-frame chunk is ~2.3 m of trajectory, as in the paper's video-rate datasets; at 240 frames it
+# was ~7 m, and held-out error measured extrapolation across corners, not localisation.
+LOOP_FRAMES = 720
+
 _BLOCK_A = {"half_x": 16.0, "half_y": 12.0}
 _BLOCK_SMALL = {"half_x": 13.0, "half_y": 10.0}
 _BLOCK_B = {"half_x": 20.0, "half_y": 8.5, "road_width": 8.0, "buildings_per_side": (3, 5),
             "height_range": (6.0, 14.0), "furniture": 10}
 
 
-def _scan(role, cond, traj, desc, frames):
+def _scan(role, cond, traj, desc, frames=LOOP_FRAMES):
     return {"role": role, "conditions": cond, "trajectory": traj, "description": desc, "num_frames": frames}
 
 
@@ -55,70 +60,70 @@ PRESETS: dict[str, dict] = {
     "office-loop": {
         "scenes": {"office-loop": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_A}},
         "scans": [
-            ("office-loop", _scan("train", C(weather="sunny", sun_azimuth_deg=135), {}, "spring, sunny", 240)),
+            ("office-loop", _scan("train", C(weather="sunny", sun_azimuth_deg=135), {}, "spring, sunny")),
             ("office-loop", _scan("train", C(weather="overcast"), {"lane_offset_m": 0.7, "start_frac": 0.01},
-                                  "spring, overcast", 240)),
+                                  "spring, overcast")),
             ("office-loop", _scan("train", C(weather="sunny", sun_elevation_deg=25, sun_azimuth_deg=230),
                                   {"lane_offset_m": -0.6, "yaw_offset_deg": 5, "start_frac": 0.02},
-                                  "spring, sunny late afternoon", 240)),
+                                  "spring, sunny late afternoon")),
             ("office-loop", _scan("inference", C(season="summer", time="morning", weather="sunny", exposure=2.2,
                                             sun_azimuth_deg=60),
-                                  {"lane_offset_m": 1.2, "yaw_offset_deg": -10}, "summer, sunny morning, over-exposed",
-                                  240)),
+                                  {"lane_offset_m": 1.2, "yaw_offset_deg": -10},
+                                  "summer, sunny morning, over-exposed")),
             ("office-loop", _scan("inference", C(season="winter", weather="snow", sun_elevation_deg=18,
                                             construction=["billboard"]),
                                   {"lane_offset_m": -1.0, "yaw_offset_deg": 12, "start_frac": 0.015},
-                                  "winter, snowy afternoon, billboard added", 240)),
+                                  "winter, snowy afternoon, billboard added")),
             ("office-loop", _scan("inference", C(season="winter", weather="sunny", sun_elevation_deg=15,
                                             sun_azimuth_deg=200, occluders=10, construction=["scaffold_panel"]),
                                   {"lane_offset_m": 1.8, "yaw_offset_deg": 6, "height_m": 1.9},
-                                  "winter, sunny afternoon, low sun, traffic, new panel", 240)),
+                                  "winter, sunny afternoon, low sun, traffic, new panel")),
         ],
     },
     "neighborhood": {
         "scenes": {"neighborhood": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_B}},
         "scans": [
-            ("neighborhood", _scan("train", C(weather="sunny"), {}, "spring, sunny", 240)),
+            ("neighborhood", _scan("train", C(weather="sunny"), {}, "spring, sunny")),
             ("neighborhood", _scan("train", C(season="fall", weather="overcast"),
-                                   {"lane_offset_m": 0.8, "start_frac": 0.01}, "fall, overcast", 240)),
+                                   {"lane_offset_m": 0.8, "start_frac": 0.01}, "fall, overcast")),
             ("neighborhood", _scan("train", C(season="fall", weather="sunny", sun_elevation_deg=30,
                                               sun_azimuth_deg=250),
-                                   {"lane_offset_m": -0.7, "start_frac": 0.02}, "fall, sunny", 240)),
+                                   {"lane_offset_m": -0.7, "start_frac": 0.02}, "fall, sunny")),
             ("neighborhood", _scan("inference", C(season="winter", time="morning", weather="cloudy", snow=0.35),
-                                   {"lane_offset_m": 1.0, "yaw_offset_deg": -12}, "winter, cloudy morning", 240)),
+                                   {"lane_offset_m": 1.0, "yaw_offset_deg": -12}, "winter, cloudy morning")),
             ("neighborhood", _scan("inference", C(season="winter", weather="sunny", sun_elevation_deg=14, snow=0.5,
                                              occluders=8),
-                                   {"lane_offset_m": -1.2, "yaw_offset_deg": 10}, "winter, sunny", 240)),
+                                   {"lane_offset_m": -1.2, "yaw_offset_deg": 10}, "winter, sunny")),
             ("neighborhood", _scan("inference", C(time="evening", weather="cloudy", lit_windows=0.2,
                                              construction=["billboard"]),
-                                   {"lane_offset_m": 0.6, "yaw_offset_deg": 14}, "spring, cloudy evening", 240)),
+                                   {"lane_offset_m": 0.6, "yaw_offset_deg": 14}, "spring, cloudy evening")),
             ("neighborhood", _scan("inference", C(time="evening", weather="rain", lit_windows=0.3, occluders=6,
                                              exposure=0.7),
                                    {"lane_offset_m": -0.5, "yaw_offset_deg": -15, "height_m": 1.8},
-                                   "spring, cloudy rainy evening, traffic", 240)),
+                                   "spring, cloudy rainy evening, traffic")),
         ],
     },
     "pose-change": {
         "scenes": {"block": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_A},
                    "room": {"kind": "indoor", "builder": "room", "conf": {}}},
         "scans": [
-            ("block", _scan("train", C(weather="sunny"), {"lane_offset_m": -1.7}, "inner lane, ccw", 240)),
+            ("block", _scan("train", C(weather="sunny"), {"lane_offset_m": -1.7}, "inner lane, ccw")),
             ("block", _scan("train", C(weather="overcast"), {"lane_offset_m": -1.2, "start_frac": 0.01},
-                            "inner lane, ccw, overcast", 240)),
+                            "inner lane, ccw, overcast")),
             ("block", _scan("inference", C(weather="sunny", sun_elevation_deg=30),
-                            {"lane_offset_m": 1.7, "reverse": True}, "outer lane, reversed direction", 240)),
+                            {"lane_offset_m": 1.7, "reverse": True}, "outer lane, reversed direction")),
             ("block", _scan("inference", C(weather="overcast"),
                             {"lane_offset_m": 0.0, "height_m": 3.0, "pitch_deg": -8},
-                            "centre line, 3 m high", 240)),
+                            "centre line, 3 m high")),
             ("room", _scan("train", C(weather="overcast", sun_elevation_deg=80),
                            {"pitch_deg": -5, "yaw_offset_deg": 25},
-                           "room, ccw looking outward", 240)),
+                           "room, ccw looking outward")),
             ("room", _scan("train", C(weather="overcast", sun_elevation_deg=80),
                            {"pitch_deg": -5, "yaw_offset_deg": 25, "lane_offset_m": 0.3, "start_frac": 0.01},
-                           "room, ccw, wider", 240)),
+                           "room, ccw, wider")),
             ("room", _scan("inference", C(weather="overcast", sun_elevation_deg=80, construction=["new_panel"]),
                            {"reverse": True, "yaw_offset_deg": -25, "lane_offset_m": -0.4, "height_m": 1.2},
-                           "room, reversed, lower, new panel", 240)),
+                           "room, reversed, lower, new panel")),
         ],
     },
 }
