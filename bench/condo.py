@@ -21,6 +21,7 @@ from typing import Any
 import cv2
 import typer
 
+from bench import plots
 from condo.commands.errors import fail
 from condo.commands.progress import console, progress_bar
 
@@ -192,55 +193,28 @@ class Bench:
 
 def plot_rounds(result: dict, path: Path) -> None:
     """Held-out median position error of every scan after each round (paper Fig. 7)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rounds = result["rounds"]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for scan in rounds[0]["evaluation"]["scans"]:
-        role = rounds[0]["evaluation"]["scans"][scan]["role"]
-        ys = [r["evaluation"]["scans"][scan]["median_m"] for r in rounds]
-        ax.plot(range(len(rounds)), ys, marker="o", linestyle="-" if role == "inference" else "--",
-                label=f"{scan} ({role})")
-    ax.set_xticks(range(len(rounds)), ["Train-only"] + [f"after {r['scan']}" for r in rounds[1:]], fontsize=8)
-    ax.set_yscale("log")
-    ax.set_ylabel("held-out median position error (m)")
-    ax.set_title("ConDo: error per scan after each round")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    errors = {scan: (e["role"], [r["evaluation"]["scans"][scan]["median_m"] for r in rounds])
+              for scan, e in rounds[0]["evaluation"]["scans"].items()}
+    steps = ["Train-only"] + [f"after {r['scan']}" for r in rounds[1:]]
+    plots.plot_errors(steps, errors, path, "ConDo: error per scan after each round")
 
 
 def plot_trajectories(bench: Bench, checkpoints: dict[str, Path], path: Path) -> None:
-    """Top-down held-out trajectories of the inference scans, predicted vs true (paper Fig. 5)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+    """Held-out positions of the inference scans, top-down, predicted vs true (paper Fig. 5)."""
     from server.training.evaluate import predict
     from shared.checkpoint import load_checkpoint
 
-    scans = bench.inference_scans()
-    fig, axes = plt.subplots(1, len(scans), figsize=(4.2 * len(scans), 4.2), squeeze=False)
     models = {name: load_checkpoint(p) for name, p in checkpoints.items()}
-    for ax, scan in zip(axes[0], scans, strict=True):
+    panels = []
+    for scan in bench.inference_scans():
         _, held = bench.learn_and_heldout(scan)
-        true = np.stack([f.pose.t for f in held])
-        ax.scatter(true[:, 0], true[:, 1], s=10, c="k", label="true")
-        for name, (model, manifest) in models.items():
-            t, _ = predict(model, held, manifest["preprocess"])
-            ax.scatter(t[:, 0], t[:, 1], s=8, label=name, alpha=0.7)
-        ax.set_title(scan.name + (f": {scan.description}" if scan.description else ""), fontsize=8)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        panels.append({
+            "title": scan.name + (f": {scan.description}" if scan.description else ""),
+            "whole": [f.pose.t for f in scan.frames], "true": [f.pose.t for f in held],
+            "predicted": {name: predict(model, held, manifest["preprocess"])[0]
+                          for name, (model, manifest) in models.items()}})
+    plots.plot_trajectories(panels, path)
 
 
 def print_table(result: dict) -> None:
@@ -323,10 +297,10 @@ def command(
                    for r in condo["rounds"]],
     }
     result["improvement"] = _ratio(result["train_only"], result["condo"])
-    plots = bench.work / bench.arch
-    plot_rounds(condo, plots / "rounds.png")
-    plot_trajectories(bench, {"Train-only": train_only, "ConDo": condo["final"]}, plots / "trajectories.png")
-    result["plots"] = [str(plots / "rounds.png"), str(plots / "trajectories.png")]
+    plot_dir = bench.work / bench.arch
+    plot_rounds(condo, plot_dir / "rounds.png")
+    plot_trajectories(bench, {"Train-only": train_only, "ConDo": condo["final"]}, plot_dir / "trajectories.png")
+    result["plots"] = [str(plot_dir / "rounds.png"), str(plot_dir / "trajectories.png")]
 
     if sweep == "budget":
         result["budget_sweep"] = []

@@ -21,6 +21,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from client.background import stop_thread
 from client.cache import CacheError, ModelCache
 from client.runtime import Runtime, load_runtime
 from shared.schemas import API_PREFIX, ModelVersion
@@ -200,13 +201,8 @@ class Updater:
         self._wake.set()
 
     def stop(self, timeout: float = 10.0) -> None:
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                logger.warning("updater thread still running after %.0f s (a download in flight)", timeout)
-            self._thread = None
+        stop_thread(self._thread, self._stop, self._wake, timeout, "a download")
+        self._thread = None
 
     def _loop(self) -> None:
         failures = 0

@@ -28,6 +28,7 @@ from typing import Any
 
 import httpx
 
+from client.background import stop_thread
 from client.images import to_jpeg
 from shared.schemas import API_PREFIX, IDEMPOTENCY_HEADER, METADATA_HEADER, ImageMetadata
 
@@ -225,13 +226,8 @@ class Uploader:
 
     def stop(self, timeout: float = 10.0) -> None:
         """Stop the thread; whatever was not sent stays queued on disk for the next start."""
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                logger.warning("uploader thread still running after %.0f s (a request in flight)", timeout)
-            self._thread = None
+        stop_thread(self._thread, self._stop, self._wake, timeout, "a request")
+        self._thread = None
         self._persist_pending()
 
     # -- sender ----------------------------------------------------------------------------------------

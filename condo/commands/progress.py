@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from rich.console import Console
@@ -24,6 +25,9 @@ def progress_bar(description: str, total: int | None = None, enabled: bool = Tru
     if not enabled:
         yield lambda done, total=None, info=None: None
         return
+    if not console.is_terminal:  # a log file or a pipe: rich draws nothing until the end, so print lines
+        yield _line_progress(description, total)
+        return
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}")]
     with Progress(*columns, console=console, transient=False) as progress:
@@ -36,3 +40,21 @@ def progress_bar(description: str, total: int | None = None, enabled: bool = Tru
             progress.update(task, completed=done, total=total, info=text)
 
         yield update
+
+
+def _line_progress(description: str, total: int | None, every_s: float = 30.0) -> Callable:
+    """``update`` that prints one plain line at most every ``every_s`` seconds, and at the end."""
+    start = last = time.monotonic()
+    state = {"total": total}
+
+    def update(done: int, total: int | None = None, info: dict | None = None) -> None:
+        nonlocal last
+        state["total"] = total or state["total"]
+        now = time.monotonic()
+        if now - last < every_s and done != state["total"]:
+            return
+        last = now
+        loss = f" loss {info['loss']:.3f}" if isinstance(info, dict) and "loss" in info else ""
+        console.print(f"{description}: {done}/{state['total'] or '?'} {now - start:.0f} s{loss}", highlight=False)
+
+    return update

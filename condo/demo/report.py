@@ -12,6 +12,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from bench import plots
+
 KEYS = ("median_m", "median_deg", "mean_m", "mean_deg")
 
 
@@ -67,68 +69,29 @@ def _cell(e: dict[str, float], stat: str) -> str:
 
 
 def plot_errors(rows: list[dict[str, Any]], path: Path) -> Path:
-    """Held-out median position error of every scan for each published version (log scale)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    xs = range(len(rows))
-    for scan, first in rows[0]["scans"].items():
-        ys = [r["scans"][scan]["median_m"] for r in rows]
-        ax.plot(xs, ys, marker="o", linestyle="-" if first["role"] == "inference" else "--",
-                label=f"{scan} ({first['role']})")
-    ax.set_xticks(list(xs), [r["label"] for r in rows])
-    ax.set_yscale("log")
-    ax.set_xlabel("published version")
-    ax.set_ylabel("held-out median position error (m)")
-    ax.set_title("ConDo demo: error per scan for each version")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    """Held-out median position error of every scan for each published version."""
+    errors = {scan: (first["role"], [r["scans"][scan]["median_m"] for r in rows])
+              for scan, first in rows[0]["scans"].items()}
+    return plots.plot_errors([r["label"] for r in rows], errors, path, "ConDo demo: error per scan for each version")
 
 
 def plot_trajectories(dataset, evaluations: dict[int, dict[str, Any]], path: Path, split_seed: int = 0) -> Path:
-    """Top-down (x, y) held-out positions of each inference scan: true, Train-only and the last version."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+    """Held-out positions of each inference scan, top-down: true, Train-only (v1) and the last version."""
     from server.data.scans import split_scan
 
     first, last = min(evaluations), max(evaluations)
     shown = [first] if first == last else [first, last]
-    scans = [s for s in dataset.by_role("inference") if s.name in evaluations[first]["predicted_t"]]
-    fig, axes = plt.subplots(1, max(1, len(scans)), figsize=(4.5 * max(1, len(scans)), 4.5), squeeze=False)
-    for ax, scan in zip(axes[0], scans, strict=False):
+    panels = []
+    for scan in dataset.by_role("inference"):
+        if scan.name not in evaluations[first]["predicted_t"]:
+            continue
         _, held = split_scan(scan, split_seed)
-        true = np.stack([f.pose.t for f in held])
-        whole = np.stack([f.pose.t for f in scan.frames])
-        ax.plot(whole[:, 0], whole[:, 1], "-", color="0.8", linewidth=1, label="whole scan")
-        ax.plot(true[:, 0], true[:, 1], "k.", markersize=6, label="held out (true)")
-        for version, style in zip(shown, ("x", "o"), strict=False):
-            t = np.asarray(evaluations[version]["predicted_t"][scan.name])
-            ax.plot(t[:, 0], t[:, 1], style, markersize=5, alpha=0.8,
-                    label="Train-only (v1)" if version == 1 else f"v{version}")
-            for a, b in zip(true, t, strict=True):  # each prediction tied to its true position
-                ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="grey", linewidth=0.4, alpha=0.5)
-        ax.set_title(f"{scan.name}: {scan.description}" if getattr(scan, "description", "") else scan.name,
-                     fontsize=9)
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(fontsize=7)
-    fig.suptitle("held-out positions, top-down: predicted vs true", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+        panels.append({
+            "title": f"{scan.name}: {scan.description}" if scan.description else scan.name,
+            "whole": [f.pose.t for f in scan.frames], "true": [f.pose.t for f in held],
+            "predicted": {"Train-only (v1)" if v == 1 else f"v{v}": evaluations[v]["predicted_t"][scan.name]
+                          for v in shown}})
+    return plots.plot_trajectories(panels, path)
 
 
 def write_html(summary: dict[str, Any], report_dir: Path) -> Path:
