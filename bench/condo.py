@@ -305,7 +305,7 @@ def command(
     if sweep == "budget":
         result["budget_sweep"] = []
         for m in BUDGETS:
-            run = bench.condo(f"condo-{teacher}-budget{m:g}", labels, multiplier=m)
+            run = condo if m == 1 else bench.condo(f"condo-{teacher}-budget{m:g}", labels, multiplier=m)
             equal = bench.retrain(f"retrain_gt-{run['iterations']}it", bench.labelled() + bench.ground_truth_pool(),
                                   {"max_iters": run["iterations"], "early_stop": False})
             result["budget_sweep"].append({"budget": m, "iterations": run["iterations"],
