@@ -247,6 +247,8 @@ def command(
     seed: int = typer.Option(0, help="seed of the data, the held-out split and training"),
     teacher: str = typer.Option("hloc", help="teacher for the main table: " + " | ".join(TEACHERS)),
     sweep: str = typer.Option(None, help="also run a sweep: budget | teacher | replay"),
+    budgets: str = typer.Option(",".join(f"{m:g}" for m in BUDGETS),
+                                help="budget multipliers of the budget sweep, comma-separated"),
     work: Path = typer.Option(Path("runs/bench"), help="cache of every stage"),
     max_iters: int = typer.Option(6000, help="iteration cap of the from-scratch trainings"),
     backbone: str = typer.Option("small", help="small | lite0 | auto"),
@@ -262,6 +264,12 @@ def command(
         fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     if sweep not in (None, "budget", "teacher", "replay"):
         fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
+    try:
+        multipliers = [float(m) for m in budgets.split(",")]
+    except ValueError:
+        fail(f"--budgets {budgets!r}: expected numbers separated by commas, e.g. 1,0.125")
+    if not all(0 < m <= 10 for m in multipliers):
+        fail(f"--budgets {budgets!r}: every multiplier must be in (0, 10]")
     if data is None:
         if preset not in PRESETS:
             fail(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -304,7 +312,7 @@ def command(
 
     if sweep == "budget":
         result["budget_sweep"] = []
-        for m in BUDGETS:
+        for m in multipliers:
             run = condo if m == 1 else bench.condo(f"condo-{teacher}-budget{m:g}", labels, multiplier=m)
             equal = bench.retrain(f"retrain_gt-{run['iterations']}it", bench.labelled() + bench.ground_truth_pool(),
                                   {"max_iters": run["iterations"], "early_stop": False})
