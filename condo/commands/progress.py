@@ -45,16 +45,15 @@ def progress_bar(description: str, total: int | None = None, enabled: bool = Tru
 def _line_progress(description: str, total: int | None, every_s: float = 30.0) -> Callable:
     """``update`` that prints one plain line at most every ``every_s`` seconds, and at the end."""
     start = last = time.monotonic()
-    state = {"total": total}
 
-    def update(done: int, total: int | None = None, info: dict | None = None) -> None:
-        nonlocal last
-        state["total"] = total or state["total"]
+    def update(done: int, total_now: int | None = None, info: dict | None = None) -> None:
+        nonlocal last, total
+        total = total_now or total
         now = time.monotonic()
-        if now - last < every_s and done != state["total"]:
+        if now - last < every_s and done != total:
             return
         last = now
         loss = f" loss {info['loss']:.3f}" if isinstance(info, dict) and "loss" in info else ""
-        console.print(f"{description}: {done}/{state['total'] or '?'} {now - start:.0f} s{loss}", highlight=False)
+        console.print(f"{description}: {done}/{total or '?'} {now - start:.0f} s{loss}", highlight=False)
 
     return update

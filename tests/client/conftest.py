@@ -66,8 +66,6 @@ TOKEN = "client-token"
 SERVER_SCENE = "lab"
 
 
-
-
 class LiveServer:
     """The condo app under uvicorn on a fixed loopback port; `stop()` and `start()` simulate an outage."""
 

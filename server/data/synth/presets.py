@@ -27,30 +27,31 @@ def _scan(role, cond, traj, desc, frames=LOOP_FRAMES):
     return {"role": role, "conditions": cond, "trajectory": traj, "description": desc, "num_frames": frames}
 
 
+def _partial_loop(scene: str, frames: int, lane_offset_m: float) -> list:
+    """The small presets' shared scans over 40 % of the loop: spring sunny and overcast (training), summer
+    over-exposed morning (inference)."""
+    return [
+        (scene, _scan("train", C(weather="sunny"), {"coverage": 0.4}, "spring, sunny", frames)),
+        (scene, _scan("train", C(weather="overcast"),
+                      {"coverage": 0.4, "lane_offset_m": lane_offset_m, "start_frac": 0.005}, "spring, overcast",
+                      frames)),
+        (scene, _scan("inference", C(season="summer", time="morning", weather="sunny", exposure=2.2),
+                      {"coverage": 0.4, "lane_offset_m": -0.6, "yaw_offset_deg": 6, "start_frac": 0.003},
+                      "summer, over-exposed morning", frames)),
+    ]
+
+
 PRESETS: dict[str, dict] = {
     # smoke and demo cover 40 % of the loop with the same frame count as a long scan would use for all of
     # it: dense enough that a held-out chunk is a few metres of trajectory, not a corner the APR never saw,
     # so what a round changes is measurable at test and demo sizes
     "smoke": {
         "scenes": {"smoke": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},
-        "scans": [
-            ("smoke", _scan("train", C(weather="sunny"), {"coverage": 0.4}, "spring, sunny", 64)),
-            ("smoke", _scan("train", C(weather="overcast"), {"coverage": 0.4, "lane_offset_m": 0.5,
-                                                               "start_frac": 0.005}, "spring, overcast", 64)),
-            ("smoke", _scan("inference", C(season="summer", time="morning", weather="sunny", exposure=2.2),
-                            {"coverage": 0.4, "lane_offset_m": -0.6, "yaw_offset_deg": 6, "start_frac": 0.003},
-                            "summer, over-exposed morning", 64)),
-        ],
+        "scans": _partial_loop("smoke", 64, lane_offset_m=0.5),
     },
     "demo": {
         "scenes": {"demo": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},
-        "scans": [
-            ("demo", _scan("train", C(weather="sunny"), {"coverage": 0.4}, "spring, sunny", 96)),
-            ("demo", _scan("train", C(weather="overcast"), {"coverage": 0.4, "lane_offset_m": 0.6,
-                                                              "start_frac": 0.005}, "spring, overcast", 96)),
-            ("demo", _scan("inference", C(season="summer", time="morning", weather="sunny", exposure=2.2),
-                           {"coverage": 0.4, "lane_offset_m": -0.6, "yaw_offset_deg": 6, "start_frac": 0.003},
-                           "summer, over-exposed morning", 96)),
+        "scans": _partial_loop("demo", 96, lane_offset_m=0.6) + [
             ("demo", _scan("inference", C(season="winter", weather="snow", sun_elevation_deg=25, occluders=6,
                                      construction=["billboard"]),
                            {"coverage": 0.4, "lane_offset_m": 1.0, "yaw_offset_deg": -8, "start_frac": 0.004},

@@ -19,5 +19,3 @@ def encode(ext: str, width: int = 64, height: int = 48, seed: int = 0) -> bytes:
     ok, buf = cv2.imencode(ext, image)
     assert ok
     return buf.tobytes()
-
-
