@@ -18,7 +18,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import cv2
 import typer
 
 from bench import plots
@@ -32,6 +31,7 @@ BUDGETS = (1.0, 0.5, 0.25, 0.125, 0.01)
 TEACHERS = ("hloc", "retrieval", "noisy-gt", "gt")
 REPLAY_FRACTIONS = (0.1, 0.25, 0.5, 1.0)
 KEYS = ("median_m", "median_deg", "mean_m", "mean_deg")
+NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6° off, many times hloc's error
 
 
 def _errors(evaluation: dict) -> dict:
@@ -86,17 +86,38 @@ class Bench:
                     train_model(self.dataset, self.arch, out, conf, update)
         return out
 
-    def teacher_labels(self, teacher: str, noise: dict | None = None) -> dict[str, list]:
-        """Accepted teacher labels of each inference scan's learnable frames, cached as JSON."""
-        from server.teacher.teachers import build_map, load_teacher
+    def teacher_labels(self, teacher: str) -> dict[str, list]:
+        """Accepted teacher labels of each inference scan's learnable frames (rows cached as JSON)."""
         from server.training.samples import Sample
         from shared.geometry import Pose
 
+        raw = self.teacher_rows(teacher)
+        out = {}
+        for scan in self.inference_scans():
+            frames = {f.index: f for f in scan.frames}
+            out[scan.name] = [Sample(frames[r["frame"]].image_path, Pose(r["t"], r["q"]), scan.scene, "teacher")
+                              for r in raw[scan.name] if r["accepted"]]
+        return out
+
+    def label_quality(self, teacher: str) -> dict:
+        """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together."""
+        from server.teacher.evaluate import summarize
+
+        rows = [r for scan_rows in self.teacher_rows(teacher).values() for r in scan_rows]
+        return {k: v for k, v in summarize(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
+
+    def teacher_rows(self, teacher: str) -> dict[str, list[dict]]:
+        """`evaluate_teacher`'s rows per inference scan: the labels and, against ground truth, their quality."""
+        from server.teacher.evaluate import evaluate_teacher
+        from server.teacher.teachers import build_map, load_teacher
+
         cache = self.work / f"labels-{teacher}.json"
         if not cache.is_file():
-            labels: dict[str, list] = {}
+            rows: dict[str, list] = {}
             for scene in self.scenes():
-                teacher_conf = {"allow_ground_truth": True, **(noise or {})} if "gt" in teacher else {}
+                teacher_conf = {"allow_ground_truth": True} if "gt" in teacher else {}
+                if teacher == "noisy-gt":
+                    teacher_conf.update(NOISY_GT)
                 map_path = None
                 if teacher in ("hloc", "retrieval"):
                     map_path = self.work / f"map-{scene}.npz"
@@ -106,25 +127,13 @@ class Bench:
                 model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
                 for scan in [s for s in self.inference_scans() if s.scene == scene]:
                     learn, _ = self.learn_and_heldout(scan)
-                    rows = []
                     with progress_bar(f"label {scan.name} ({teacher})", len(learn), not self.quiet) as update:
-                        for i, frame in enumerate(learn):
-                            image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
-                            with self.timer("teacher"):
-                                result = model.localize(image, self.dataset.intrinsics, frame)
-                            rows.append({"frame": frame.index, "accepted": result.accepted, "reason": result.reason,
-                                         "t": result.pose.t.tolist() if result.accepted else None,
-                                         "q": result.pose.q.tolist() if result.accepted else None})
-                            update(i + 1, len(learn))
-                    labels[scan.name] = rows
-            cache.write_text(json.dumps(labels))
-        raw = json.loads(cache.read_text())
-        out = {}
-        for scan in self.inference_scans():
-            frames = {f.index: f for f in scan.frames}
-            out[scan.name] = [Sample(frames[r["frame"]].image_path, Pose(r["t"], r["q"]), scan.scene, "teacher")
-                              for r in raw[scan.name] if r["accepted"]]
-        return out
+                        with self.timer("teacher"):
+                            summary = evaluate_teacher(model, learn, self.dataset.intrinsics,
+                                                       self.dataset.scene_extent_m[scene], progress=update)
+                    rows[scan.name] = summary["rows"]
+            cache.write_text(json.dumps(rows))
+        return json.loads(cache.read_text())
 
     def evaluate(self, ckpt: Path) -> dict:
         from server.training.evaluate import evaluate_dataset
@@ -234,6 +243,19 @@ def print_table(result: dict) -> None:
     table.add_row("improvement (Train-only / ConDo)", *(f"{imp[r][k]:.1f}x" for r in ("train", "inference")
                                                         for k in ("median_m", "mean_m")), "")
     console.print(table)
+    # (setting, ConDo's errors, Re-train with GT's at equal iterations or None)
+    sweeps = [(f"budget {r['budget']:g} ({r['iterations']} it)", r["condo"], r["retrain_gt"])
+              for r in result.get("budget_sweep", [])]
+    sweeps += [(f"teacher {k}", v, None) for k, v in result.get("teacher_sweep", {}).items()]
+    sweeps += [(f"replay {k}", v, None) for k, v in result.get("replay_sweep", {}).items()]
+    if sweeps:
+        table = Table(title="sweep: held-out inference-scan error, median / mean m")
+        for col in ("setting", "ConDo", "Re-train with GT, equal iterations"):
+            table.add_column(col)
+        for name, *errors in sweeps:
+            table.add_row(name, *(f"{e['inference']['median_m']:.2f} / {e['inference']['mean_m']:.2f}" if e else ""
+                                  for e in errors))
+        console.print(table)
 
 
 def _ratio(a: dict, b: dict) -> dict:
@@ -300,6 +322,7 @@ def command(
                        "retrain_gt": json.loads((retrain_gt / "manifest.json").read_text())["iterations_run"]},
         "budget_b": json.loads((train_only / "manifest.json").read_text())["budget_b"],
         "teacher_accepted": {s: len(v) for s, v in labels.items()},
+        "teacher_labels": bench.label_quality(teacher),
         "rounds": [{k: r[k] for k in ("round", "scan", "iterations")} | {"num_new": r.get("num_new", 0)} |
                    {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
                    for r in condo["rounds"]],
@@ -322,13 +345,14 @@ def command(
     elif sweep == "teacher":
         result["teacher_sweep"] = {}
         for kind in TEACHERS:
-            noise = {"sigma_m": 0.3, "sigma_deg": 1.5} if kind == "noisy-gt" else None
-            run = bench.condo(f"condo-{kind}", bench.teacher_labels(kind, noise))
-            result["teacher_sweep"][kind] = _errors(run["rounds"][-1]["evaluation"])
+            run = condo if kind == teacher else bench.condo(f"condo-{kind}", bench.teacher_labels(kind))
+            result["teacher_sweep"][kind] = {**_errors(run["rounds"][-1]["evaluation"]),
+                                             "labels": bench.label_quality(kind)}
     elif sweep == "replay":
         result["replay_sweep"] = {}
         for f in REPLAY_FRACTIONS:
-            run = bench.condo(f"condo-{teacher}-replay{f:g}", labels, replay_fraction=f)
+            # 100 % of the data is the unbounded main run: uniform over S ∪ Δ is uniform over the buffer
+            run = condo if f == 1 else bench.condo(f"condo-{teacher}-replay{f:g}", labels, replay_fraction=f)
             result["replay_sweep"][f"{f:g}"] = _errors(run["rounds"][-1]["evaluation"])
     result["seconds"] = {**bench.seconds, "total": round(time.time() - started, 1)}
     (bench.work / bench.arch / "result.json").write_text(json.dumps(result, indent=2))

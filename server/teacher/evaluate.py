@@ -30,7 +30,8 @@ def _stat(values: list[float], fn) -> float | None:
 
 def evaluate_teacher(teacher: Teacher, frames: list[Frame], intrinsics: Intrinsics, scene_extent_m: float,
                      conf: dict | None = None, progress=None) -> dict:
-    """Summary over `frames` (keys of `condo teacher eval --json`) plus per-scan rows and reasons."""
+    """Summary over `frames` (keys of `condo teacher eval --json`) plus per-scan summaries and one row per
+    frame (with the accepted pose, so the benchmark labels its pool from these rows)."""
     conf = {**default_conf, **(conf or {})}
     wrong_m = conf["wrong_fraction_of_extent"] * scene_extent_m
     rows = []
@@ -41,9 +42,10 @@ def evaluate_teacher(teacher: Teacher, frames: list[Frame], intrinsics: Intrinsi
         cpu0 = time.thread_time()
         result = teacher.localize(image, intrinsics, frame)
         cpu_ms = 1e3 * (time.thread_time() - cpu0)
-        row = {"scan": frame.scan, "accepted": result.accepted, "reason": result.reason, "ms": result.ms,
-               "cpu_ms": cpu_ms, "inliers": result.inliers, "inlier_ratio": result.inlier_ratio}
+        row = {"scan": frame.scan, "frame": frame.index, "accepted": result.accepted, "reason": result.reason,
+               "ms": result.ms, "cpu_ms": cpu_ms, "inliers": result.inliers, "inlier_ratio": result.inlier_ratio}
         if result.accepted:
+            row["t"], row["q"] = result.pose.t.tolist(), result.pose.q.tolist()
             row["error_m"] = float(position_error(result.pose, frame.pose))
             row["error_deg"] = float(rotation_error_deg(result.pose, frame.pose))
             row["wrong"] = row["error_m"] > wrong_m or row["error_deg"] > conf["wrong_deg"]

@@ -1,0 +1,72 @@
+"""`condo bench condo` end to end on the smoke preset: the JSON the issue specifies, from real stages.
+
+The ground-truth teacher keeps labelling instant; a few dozen iterations keep training cheap. The run is
+shared by the tests of this module (each checks one property of its output).
+"""
+
+import json
+import math
+
+import pytest
+from typer.testing import CliRunner
+
+from condo.cli import app
+
+ERRORS = {"median_m", "median_deg", "mean_m", "mean_deg"}
+
+
+@pytest.fixture(scope="module")
+def bench_run(smoke_dataset, tmp_path_factory):
+    work = tmp_path_factory.mktemp("bench")
+    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", "40",
+            "--sweep", "replay", "--work", str(work), "--json"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return json.loads(result.output), work, args
+
+
+def test_result_has_the_three_methods_on_train_and_inference_scans(bench_run):
+    result, _, _ = bench_run
+    for method in ("train_only", "condo", "retrain_gt"):
+        assert set(result[method]) == {"train", "inference"}
+        assert all(set(result[method][role]) == ERRORS for role in ("train", "inference"))
+    assert set(result["iterations"]) >= {"condo", "retrain_gt"}
+
+
+def test_each_reveal_gets_one_round_of_the_budgeted_iterations(bench_run):
+    result, _, _ = bench_run
+    rounds = result["rounds"][1:]
+    assert [(r["scan"], r["num_new"]) for r in rounds] == list(result["teacher_accepted"].items())
+    batch = 32  # the bench trains with the default batch size
+    for r in rounds:
+        assert r["iterations"] == math.ceil(r["num_new"] * result["budget_b"] / batch)
+    assert result["iterations"]["condo"] == sum(r["iterations"] for r in rounds)
+
+
+def test_label_quality_is_measured_against_ground_truth(bench_run):
+    labels = bench_run[0]["teacher_labels"]
+    assert labels["accepted_rate"] == 1.0 and labels["wrong_accepted_rate"] == 0.0
+    assert labels["median_m"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_replay_sweep_reports_every_fraction_and_the_full_buffer_is_the_main_run(bench_run):
+    result, _, _ = bench_run
+    assert list(result["replay_sweep"]) == ["0.1", "0.25", "0.5", "1"]
+    assert result["replay_sweep"]["1"] == result["condo"]
+    assert result["replay_sweep"]["0.1"] != result["condo"]  # a smaller buffer is a different run
+
+
+def test_plots_are_written(bench_run):
+    result, _, _ = bench_run
+    from pathlib import Path
+
+    assert all(Path(p).stat().st_size > 0 and p.endswith(".png") for p in result["plots"])
+
+
+def test_a_rerun_reads_every_stage_from_the_cache(bench_run):
+    result, work, args = bench_run
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0, again.output
+    rerun = json.loads(again.output)
+    assert rerun["condo"] == result["condo"] and rerun["replay_sweep"] == result["replay_sweep"]
+    assert "train_only" not in rerun["seconds"] and "condo-gt" not in rerun["seconds"]  # nothing trained again
