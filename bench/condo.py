@@ -271,6 +271,9 @@ def command(
     sweep: str = typer.Option(None, help="also run a sweep: budget | teacher | replay"),
     budgets: str = typer.Option(",".join(f"{m:g}" for m in BUDGETS),
                                 help="budget multipliers of the budget sweep, comma-separated"),
+    teachers: str = typer.Option(",".join(TEACHERS), help="teachers of the teacher sweep, comma-separated"),
+    fractions: str = typer.Option(",".join(f"{f:g}" for f in REPLAY_FRACTIONS),
+                                  help="replay-buffer sizes of the replay sweep (fractions of all data seen)"),
     work: Path = typer.Option(Path("runs/bench"), help="cache of every stage"),
     max_iters: int = typer.Option(6000, help="iteration cap of the from-scratch trainings"),
     backbone: str = typer.Option("small", help="small | lite0 | auto"),
@@ -292,6 +295,15 @@ def command(
         fail(f"--budgets {budgets!r}: expected numbers separated by commas, e.g. 1,0.125")
     if not all(0 < m <= 10 for m in multipliers):
         fail(f"--budgets {budgets!r}: every multiplier must be in (0, 10]")
+    sweep_teachers = teachers.split(",")
+    if not set(sweep_teachers) <= set(TEACHERS):
+        fail(f"--teachers {teachers!r}: choose from {', '.join(TEACHERS)}")
+    try:
+        replay_fractions = [float(f) for f in fractions.split(",")]
+    except ValueError:
+        fail(f"--fractions {fractions!r}: expected numbers separated by commas, e.g. 0.1,0.5")
+    if not all(0 < f <= 1 for f in replay_fractions):
+        fail(f"--fractions {fractions!r}: every fraction must be in (0, 1]")
     if data is None:
         if preset not in PRESETS:
             fail(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -344,13 +356,13 @@ def command(
                                            "retrain_gt": _errors(bench.evaluate(equal))})
     elif sweep == "teacher":
         result["teacher_sweep"] = {}
-        for kind in TEACHERS:
+        for kind in sweep_teachers:
             run = condo if kind == teacher else bench.condo(f"condo-{kind}", bench.teacher_labels(kind))
             result["teacher_sweep"][kind] = {**_errors(run["rounds"][-1]["evaluation"]),
                                              "labels": bench.label_quality(kind)}
     elif sweep == "replay":
         result["replay_sweep"] = {}
-        for f in REPLAY_FRACTIONS:
+        for f in replay_fractions:
             # 100 % of the data is the unbounded main run: uniform over S ∪ Δ is uniform over the buffer
             run = condo if f == 1 else bench.condo(f"condo-{teacher}-replay{f:g}", labels, replay_fraction=f)
             result["replay_sweep"][f"{f:g}"] = _errors(run["rounds"][-1]["evaluation"])

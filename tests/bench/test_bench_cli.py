@@ -10,6 +10,9 @@ from condo.cli import app
     (["--budgets", "1,x"], "expected numbers"),
     (["--budgets", "0"], "must be in (0, 10]"),
     (["--sweep", "speed"], "unknown sweep"),
+    (["--teachers", "hloc,oracle"], "choose from"),
+    (["--fractions", "0.1,2"], "must be in (0, 1]"),
+    (["--fractions", "ten"], "expected numbers"),
     (["--arch", "resnet"], "unknown arch"),
 ])
 def test_bad_options_exit_2_with_a_message(tmp_path, args, message):
