@@ -177,7 +177,8 @@ class Bench:
         return {"final": parent, "rounds": rounds, "iterations": sum(r["iterations"] for r in rounds)}
 
     def retrain(self, tag: str, samples: list, conf: dict) -> Path:
-        """From scratch on S ∪ Δ; validation carved out of every scan's learnable frames."""
+        """From scratch on S ∪ Δ; validation carved out of every scan's learnable frames, with the labels
+        the samples carry (so Re-train with teacher labels never early-stops on ground truth of Δ)."""
         from server.data.scans import split_validation
         from server.training.train import train_samples
 
@@ -186,9 +187,10 @@ class Bench:
             frames = {s.image_path: s for s in samples}
             learn = [f for scan in self.dataset.scans if scan.scene in self.scenes()
                      for f in self.learn_and_heldout(scan)[0] if f.image_path in frames]
-            train_frames, validation = split_validation(learn, self.seed)
+            train_frames, validation_frames = split_validation(learn, self.seed)
             keep = {f.image_path for f in train_frames}
             train_set = [s for s in samples if s.image_path in keep]
+            validation = [frames[f.image_path] for f in validation_frames]
             with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:
                 with self.timer(tag):
                     train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch}, update)
@@ -233,7 +235,9 @@ def print_table(result: dict) -> None:
     for col in ("method", "train median m / °", "train mean m / °", "inference median m / °",
                 "inference mean m / °", "iterations"):
         table.add_column(col)
-    for name in ("train_only", "condo", "retrain_gt"):
+    for name in ("train_only", "condo", "retrain_gt", "retrain_teacher"):
+        if name not in result:
+            continue
         e = result[name]
         cells = [f"{e[r]['median_m']:.2f} / {e[r]['median_deg']:.1f}" if s == "median" else
                  f"{e[r]['mean_m']:.2f} / {e[r]['mean_deg']:.1f}" for r in ("train", "inference")
@@ -278,6 +282,8 @@ def command(
     max_iters: int = typer.Option(6000, help="iteration cap of the from-scratch trainings"),
     backbone: str = typer.Option("small", help="small | lite0 | auto"),
     threads: int = typer.Option(1, help="torch threads for training (2 only on otherwise idle cores)"),
+    retrain_teacher: bool = typer.Option(False, "--retrain-teacher",
+                                         help="also Re-train from scratch on S ∪ Δ with the teacher's labels"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train-only vs ConDo vs Re-train with GT on held-out frames (paper Tables 1-2), with plots."""
@@ -339,6 +345,11 @@ def command(
                    {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
                    for r in condo["rounds"]],
     }
+    if retrain_teacher:
+        pool = [x for scan_labels in labels.values() for x in scan_labels]
+        run = bench.retrain(f"retrain_teacher-{teacher}", bench.labelled() + pool, {})
+        result["retrain_teacher"] = _errors(bench.evaluate(run))
+        result["iterations"]["retrain_teacher"] = json.loads((run / "manifest.json").read_text())["iterations_run"]
     result["improvement"] = _ratio(result["train_only"], result["condo"])
     plot_dir = bench.work / bench.arch
     plot_rounds(condo, plot_dir / "rounds.png")

@@ -1,7 +1,7 @@
 """`condo bench condo` end to end on the smoke preset: the JSON the issue specifies, from real stages.
 
-The ground-truth teacher keeps labelling instant; a few dozen iterations keep training cheap. The run is
-shared by the tests of this module (each checks one property of its output).
+The ground-truth teacher keeps labelling instant; a few dozen iterations keep training cheap. The run
+(with the optional Re-train with teacher labels) is shared by this module's tests, one property each.
 """
 
 import json
@@ -19,7 +19,7 @@ ERRORS = {"median_m", "median_deg", "mean_m", "mean_deg"}
 def bench_run(smoke_dataset, tmp_path_factory):
     work = tmp_path_factory.mktemp("bench")
     args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", "40",
-            "--sweep", "replay", "--work", str(work), "--json"]
+            "--sweep", "replay", "--retrain-teacher", "--work", str(work), "--json"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     return json.loads(result.output), work, args
@@ -27,10 +27,10 @@ def bench_run(smoke_dataset, tmp_path_factory):
 
 def test_result_has_the_three_methods_on_train_and_inference_scans(bench_run):
     result, _, _ = bench_run
-    for method in ("train_only", "condo", "retrain_gt"):
+    for method in ("train_only", "condo", "retrain_gt", "retrain_teacher"):
         assert set(result[method]) == {"train", "inference"}
         assert all(set(result[method][role]) == ERRORS for role in ("train", "inference"))
-    assert set(result["iterations"]) >= {"condo", "retrain_gt"}
+    assert set(result["iterations"]) >= {"condo", "retrain_gt", "retrain_teacher"}
 
 
 def test_each_reveal_gets_one_round_of_the_budgeted_iterations(bench_run):
