@@ -262,6 +262,17 @@ def print_table(result: dict) -> None:
         console.print(table)
 
 
+def _number_list(option: str, text: str, upper: float, example: str) -> list[float]:
+    """A comma-separated option of numbers in (0, upper], or exit 2 with a message."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        fail(f"{option} {text!r}: expected numbers separated by commas, e.g. {example}")
+    if not all(0 < v <= upper for v in values):
+        fail(f"{option} {text!r}: every value must be in (0, {upper:g}]")
+    return values
+
+
 def _ratio(a: dict, b: dict) -> dict:
     return {role: {k: a[role][k] / max(b[role][k], 1e-9) for k in KEYS} for role in ("train", "inference")}
 
@@ -295,21 +306,11 @@ def command(
         fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     if sweep not in (None, "budget", "teacher", "replay"):
         fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
-    try:
-        multipliers = [float(m) for m in budgets.split(",")]
-    except ValueError:
-        fail(f"--budgets {budgets!r}: expected numbers separated by commas, e.g. 1,0.125")
-    if not all(0 < m <= 10 for m in multipliers):
-        fail(f"--budgets {budgets!r}: every multiplier must be in (0, 10]")
+    multipliers = _number_list("--budgets", budgets, 10, "1,0.125")
     sweep_teachers = teachers.split(",")
     if not set(sweep_teachers) <= set(TEACHERS):
         fail(f"--teachers {teachers!r}: choose from {', '.join(TEACHERS)}")
-    try:
-        replay_fractions = [float(f) for f in fractions.split(",")]
-    except ValueError:
-        fail(f"--fractions {fractions!r}: expected numbers separated by commas, e.g. 0.1,0.5")
-    if not all(0 < f <= 1 for f in replay_fractions):
-        fail(f"--fractions {fractions!r}: every fraction must be in (0, 1]")
+    replay_fractions = _number_list("--fractions", fractions, 1, "0.1,0.5")
     if data is None:
         if preset not in PRESETS:
             fail(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
