@@ -233,6 +233,8 @@ class Worker:
             return row
 
     def _samples(self, ctx: SceneContext, round_row: Round):
+        """S and Δ for a round, Δ in content order: concurrent clients upload in any order, and the
+        round's batches (index draws over the list) must depend on which images it has, not on when they came."""
         from server.training.samples import Sample, samples_from_frames
         from shared.geometry import Pose
 
@@ -240,7 +242,7 @@ class Worker:
         with self.db.session() as s:
             rows = s.execute(select(Image.blob_path, Label.t, Label.q).join(Label, Label.image_id == Image.id)
                              .where(Image.scene == ctx.name, Image.round_id <= round_row.id,
-                                    Label.accepted.is_(True)).order_by(Image.id)).all()
+                                    Label.accepted.is_(True)).order_by(Image.sha256)).all()
         pool = [Sample(blob_path(self.settings.blob_dir, p).resolve(), Pose(t, q), ctx.data_scene, "teacher")
                 for p, t, q in rows]
         return labelled, pool
