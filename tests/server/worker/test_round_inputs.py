@@ -1,0 +1,50 @@
+"""A round's teacher pool depends on which images the scene has, not on the order they arrived in:
+clients upload concurrently, and the round's batches are index draws over the pool list."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+from worker_helpers import ADMIN, CLIENT
+
+from server.api.app import create_app
+from server.core.config import Settings
+from server.data.scans import load_dataset
+from server.store.tables import Image, Label, Round
+from server.worker import Worker
+
+
+def _pool_after_uploading(data_dir: Path, frames) -> list[Path]:
+    settings = Settings(data_dir=data_dir, client_tokens=CLIENT, admin_token=ADMIN, auto_rounds=False,
+                        _env_file=None)
+    with TestClient(create_app(settings)) as http:
+        for f in frames:
+            r = http.post("/v1/scenes/smoke/images", content=f.image_path.read_bytes(),
+                          headers={"Authorization": f"Bearer {CLIENT}", "Content-Type": "image/png"})
+            assert r.status_code == 201
+    worker = Worker(settings)
+    with worker.db.write() as s:  # accepted labels and a round that reveals them, as the worker leaves them
+        round_row = Round(scene="smoke", base_version=1)
+        s.add(round_row)
+        s.flush()
+        for image in s.scalars(select(Image)):
+            s.add(Label(image_id=image.id, accepted=True, t=[0.0, 0.0, 0.0], q=[1.0, 0.0, 0.0, 0.0]))
+            image.round_id = round_row.id
+        s.flush()
+        s.expunge(round_row)
+    _, pool = worker._samples(worker.scene("smoke"), round_row)
+    return [p.image_path.read_bytes() for p in pool]
+
+
+def test_the_pool_is_the_same_list_whatever_the_upload_order(bootstrapped, smoke_dataset, tmp_path):
+    frames = load_dataset(smoke_dataset).by_role("inference")[0].frames[:8]
+    forward, backward = tmp_path / "forward", tmp_path / "backward"
+    shutil.copytree(bootstrapped, forward)
+    shutil.copytree(bootstrapped, backward)
+    pool = _pool_after_uploading(forward, frames)
+    assert len(pool) == len(frames)
+    assert pool == _pool_after_uploading(backward, frames[::-1])
+    assert pool != [f.image_path.read_bytes() for f in frames]  # not simply arrival order
