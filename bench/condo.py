@@ -11,6 +11,7 @@ equal iterations: paper Table 4), ``teacher`` (hloc, retrieval, noisy-gt, gt: Ta
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
@@ -106,6 +107,7 @@ class Bench:
         rows = [r for scan_rows in self.teacher_rows(teacher).values() for r in scan_rows]
         return {k: v for k, v in summarize(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
 
+    @functools.cache  # noqa: B019  (one Bench per command; the rows are read once per teacher)
     def teacher_rows(self, teacher: str) -> dict[str, list[dict]]:
         """`evaluate_teacher`'s rows per inference scan: the labels and, against ground truth, their quality."""
         from server.teacher.evaluate import evaluate_teacher
@@ -142,16 +144,22 @@ class Bench:
         model, manifest = load_checkpoint(ckpt)
         return evaluate_dataset(model, self.dataset, manifest["preprocess"], self.seed, scenes=self.scenes())
 
-    def condo(self, tag: str, labels: dict[str, list], multiplier: float = 1.0,
-              replay_fraction: float | None = None) -> dict[str, Any]:
-        """One round per revealed inference scan; evaluation after each (paper Fig. 7)."""
+    @functools.cache  # noqa: B019  (a sweep row that is the main run is evaluated once)
+    def condo(self, teacher: str, multiplier: float = 1.0, replay_fraction: float = 1.0) -> dict[str, Any]:
+        """One round per revealed inference scan; evaluation after each (paper Fig. 7).
+
+        A reservoir of all data seen (fraction 1) samples exactly as the unbounded S ∪ Δ does, so it is the
+        unbounded run; likewise the full budget. So a sweep's default row is the main run, by its tag."""
         from server.training.replay import ReservoirBuffer
         from server.training.rounds import run_round
 
+        tag = f"condo-{teacher}" + (f"-budget{multiplier:g}" if multiplier != 1 else "") + \
+            (f"-replay{replay_fraction:g}" if replay_fraction != 1 else "")
+        labels = self.teacher_labels(teacher)
         parent = self.train_only()
         labelled, pool = self.labelled(), []
         buffer = None
-        if replay_fraction is not None:
+        if replay_fraction != 1:
             buffer = ReservoirBuffer(fraction=replay_fraction, seed=self.seed)
             buffer.update(labelled)
         rounds = [{"round": 0, "scan": None, "iterations": 0, "evaluation": self.evaluate(parent)}]
@@ -329,7 +337,7 @@ def command(
                   {"max_iters": max_iters, "backbone": backbone, "threads": threads}, quiet=as_json)
     train_only = bench.train_only()
     labels = bench.teacher_labels(teacher)
-    condo = bench.condo(f"condo-{teacher}", labels)
+    condo = bench.condo(teacher)
     retrain_gt = bench.retrain("retrain_gt", bench.labelled() + bench.ground_truth_pool(), {})
     result: dict[str, Any] = {
         "preset": name, "arch": arch, "seed": seed, "teacher": teacher,
@@ -360,7 +368,7 @@ def command(
     if sweep == "budget":
         result["budget_sweep"] = []
         for m in multipliers:
-            run = condo if m == 1 else bench.condo(f"condo-{teacher}-budget{m:g}", labels, multiplier=m)
+            run = bench.condo(teacher, multiplier=m)
             equal = bench.retrain(f"retrain_gt-{run['iterations']}it", bench.labelled() + bench.ground_truth_pool(),
                                   {"max_iters": run["iterations"], "early_stop": False})
             result["budget_sweep"].append({"budget": m, "iterations": run["iterations"],
@@ -369,14 +377,13 @@ def command(
     elif sweep == "teacher":
         result["teacher_sweep"] = {}
         for kind in sweep_teachers:
-            run = condo if kind == teacher else bench.condo(f"condo-{kind}", bench.teacher_labels(kind))
+            run = bench.condo(kind)
             result["teacher_sweep"][kind] = {**_errors(run["rounds"][-1]["evaluation"]),
                                              "labels": bench.label_quality(kind)}
     elif sweep == "replay":
         result["replay_sweep"] = {}
         for f in replay_fractions:
-            # 100 % of the data is the unbounded main run: uniform over S ∪ Δ is uniform over the buffer
-            run = condo if f == 1 else bench.condo(f"condo-{teacher}-replay{f:g}", labels, replay_fraction=f)
+            run = bench.condo(teacher, replay_fraction=f)
             result["replay_sweep"][f"{f:g}"] = _errors(run["rounds"][-1]["evaluation"])
     result["seconds"] = {**bench.seconds, "total": round(time.time() - started, 1)}
     (bench.work / bench.arch / "result.json").write_text(json.dumps(result, indent=2))

@@ -6,6 +6,7 @@ The ground-truth teacher keeps labelling instant; a few dozen iterations keep tr
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -34,10 +35,11 @@ def test_result_has_the_three_methods_on_train_and_inference_scans(bench_run):
 
 
 def test_each_reveal_gets_one_round_of_the_budgeted_iterations(bench_run):
-    result, _, _ = bench_run
+    result, work, _ = bench_run
     rounds = result["rounds"][1:]
     assert [(r["scan"], r["num_new"]) for r in rounds] == list(result["teacher_accepted"].items())
-    batch = 32  # the bench trains with the default batch size
+    (manifest,) = work.glob("*/posenet/train_only/manifest.json")
+    batch = json.loads(manifest.read_text())["batch_size"]  # a round keeps its parent's batch size
     for r in rounds:
         assert r["iterations"] == math.ceil(r["num_new"] * result["budget_b"] / batch)
     assert result["iterations"]["condo"] == sum(r["iterations"] for r in rounds)
@@ -58,8 +60,6 @@ def test_replay_sweep_reports_every_fraction_and_the_full_buffer_is_the_main_run
 
 def test_plots_are_written(bench_run):
     result, _, _ = bench_run
-    from pathlib import Path
-
     assert all(Path(p).stat().st_size > 0 and p.endswith(".png") for p in result["plots"])
 
 

@@ -6,25 +6,20 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from fastapi.testclient import TestClient
 from sqlalchemy import select
-from worker_helpers import ADMIN, CLIENT
+from worker_helpers import ADMIN, CLIENT, upload_frames
 
-from server.api.app import create_app
 from server.core.config import Settings
 from server.data.scans import load_dataset
 from server.store.tables import Image, Label, Round
 from server.worker import Worker
 
 
-def _pool_after_uploading(data_dir: Path, frames) -> list[Path]:
+def _pool_after_uploading(data_dir: Path, frames) -> list[bytes]:
+    """The image bytes of a round's teacher pool, in the order the round draws from."""
     settings = Settings(data_dir=data_dir, client_tokens=CLIENT, admin_token=ADMIN, auto_rounds=False,
                         _env_file=None)
-    with TestClient(create_app(settings)) as http:
-        for f in frames:
-            r = http.post("/v1/scenes/smoke/images", content=f.image_path.read_bytes(),
-                          headers={"Authorization": f"Bearer {CLIENT}", "Content-Type": "image/png"})
-            assert r.status_code == 201
+    upload_frames(settings, frames)
     worker = Worker(settings)
     with worker.db.write() as s:  # accepted labels and a round that reveals them, as the worker leaves them
         round_row = Round(scene="smoke", base_version=1)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
-from worker_helpers import ADMIN, CLIENT, condo_env, start, wait_for
+from worker_helpers import ADMIN, CLIENT, condo_env, start, upload_frames, wait_for
 
 from server.api.app import create_app
 from server.core.config import Settings
@@ -26,12 +26,7 @@ def _settings(data_dir: Path) -> Settings:
 
 
 def _upload(settings: Settings, dataset_dir: Path, n: int) -> None:
-    frames = load_dataset(dataset_dir).by_role("inference")[0].frames[:n]
-    with TestClient(create_app(settings)) as http:
-        for f in frames:
-            r = http.post("/v1/scenes/smoke/images", content=f.image_path.read_bytes(),
-                          headers={"Authorization": f"Bearer {CLIENT}", "Content-Type": "image/png"})
-            assert r.status_code == 201
+    upload_frames(settings, load_dataset(dataset_dir).by_role("inference")[0].frames[:n])
 
 
 def _count(db: Database, stmt) -> int:

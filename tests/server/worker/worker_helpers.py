@@ -42,3 +42,16 @@ def stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def upload_frames(settings, frames) -> None:
+    """POST each frame's image bytes to the smoke scene through the app (in-process), asserting 201."""
+    from fastapi.testclient import TestClient
+
+    from server.api.app import create_app
+
+    with TestClient(create_app(settings)) as http:
+        for f in frames:
+            r = http.post("/v1/scenes/smoke/images", content=f.image_path.read_bytes(),
+                          headers={"Authorization": f"Bearer {CLIENT}", "Content-Type": "image/png"})
+            assert r.status_code == 201
