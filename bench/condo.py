@@ -51,6 +51,13 @@ class Bench:
         self.work.mkdir(parents=True, exist_ok=True)
         self.seconds: dict[str, float] = {}
 
+    @property
+    def models(self) -> Path:
+        """Where this setting's trained stages live: named by what shapes a model (architecture, backbone,
+        iteration cap), so a rerun with another cap trains anew instead of reusing a stale stage.
+        The map and the teacher's labels depend on none of these and are shared one level up."""
+        return self.work / f"{self.arch}-{self.train_conf['backbone']}-cap{self.train_conf['max_iters']}"
+
     # --- data -------------------------------------------------------------------------------------------
     def scenes(self) -> list[str]:
         return self.dataset.scenes if self.arch == "posetransformer" else self.dataset.scenes[:1]
@@ -79,7 +86,7 @@ class Bench:
     def train_only(self) -> Path:
         from server.training.train import train_model
 
-        out = self.work / self.arch / "train_only"
+        out = self.models / "train_only"
         if not (out / "manifest.json").is_file():
             with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"), not self.quiet) as update:
                 conf = {**self.train_conf, "scene": None if self.arch == "posetransformer" else self.scenes()[0]}
@@ -165,7 +172,7 @@ class Bench:
         rounds = [{"round": 0, "scan": None, "iterations": 0, "evaluation": self.evaluate(parent)}]
         for k, scan in enumerate(self.inference_scans(), start=1):
             new = labels[scan.name]
-            out = self.work / self.arch / tag / f"round-{k}"
+            out = self.models / tag / f"round-{k}"
             if buffer is not None:
                 buffer.update(new)
                 data, extra = list(buffer.items), []
@@ -190,7 +197,7 @@ class Bench:
         from server.data.scans import split_validation
         from server.training.train import train_samples
 
-        out = self.work / self.arch / tag
+        out = self.models / tag
         if not (out / "manifest.json").is_file():
             frames = {s.image_path: s for s in samples}
             learn = [f for scan in self.dataset.scans if scan.scene in self.scenes()
@@ -360,7 +367,7 @@ def command(
         result["retrain_teacher"] = _errors(bench.evaluate(run))
         result["iterations"]["retrain_teacher"] = json.loads((run / "manifest.json").read_text())["iterations_run"]
     result["improvement"] = _ratio(result["train_only"], result["condo"])
-    plot_dir = bench.work / bench.arch
+    plot_dir = bench.models
     plot_rounds(condo, plot_dir / "rounds.png")
     plot_trajectories(bench, {"Train-only": train_only, "ConDo": condo["final"]}, plot_dir / "trajectories.png")
     result["plots"] = [str(plot_dir / "rounds.png"), str(plot_dir / "trajectories.png")]
@@ -386,7 +393,7 @@ def command(
             run = bench.condo(teacher, replay_fraction=f)
             result["replay_sweep"][f"{f:g}"] = _errors(run["rounds"][-1]["evaluation"])
     result["seconds"] = {**bench.seconds, "total": round(time.time() - started, 1)}
-    (bench.work / bench.arch / "result.json").write_text(json.dumps(result, indent=2))
+    (bench.models / "result.json").write_text(json.dumps(result, indent=2))
     if as_json:
         typer.echo(json.dumps(result, indent=2))
     else:

@@ -38,7 +38,7 @@ def test_each_reveal_gets_one_round_of_the_budgeted_iterations(bench_run):
     result, work, _ = bench_run
     rounds = result["rounds"][1:]
     assert [(r["scan"], r["num_new"]) for r in rounds] == list(result["teacher_accepted"].items())
-    (manifest,) = work.glob("*/posenet/train_only/manifest.json")
+    (manifest,) = work.glob("*/posenet-small-cap*/train_only/manifest.json")
     batch = json.loads(manifest.read_text())["batch_size"]  # a round keeps its parent's batch size
     for r in rounds:
         assert r["iterations"] == math.ceil(r["num_new"] * result["budget_b"] / batch)
@@ -70,3 +70,14 @@ def test_a_rerun_reads_every_stage_from_the_cache(bench_run):
     rerun = json.loads(again.output)
     assert rerun["condo"] == result["condo"] and rerun["replay_sweep"] == result["replay_sweep"]
     assert "train_only" not in rerun["seconds"] and "condo-gt" not in rerun["seconds"]  # nothing trained again
+
+
+def test_a_different_iteration_cap_or_backbone_gets_its_own_model_stages(smoke_dataset, tmp_path):
+    from bench.condo import Bench
+
+    def models(**conf):
+        return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": 40, "backbone": "small", **conf},
+                     quiet=True).models
+
+    assert len({models(), models(max_iters=80), models(backbone="lite0")}) == 3
+    assert models().parent == tmp_path  # the map and the labels, one level up, stay shared
