@@ -24,6 +24,7 @@ import typer
 from bench import plots
 from condo.commands.errors import fail
 from condo.commands.progress import console, progress_bar
+from server.training import MAX_ITERS
 
 logger = logging.getLogger(__name__)
 
@@ -305,7 +306,7 @@ def command(
     fractions: str = typer.Option(",".join(f"{f:g}" for f in REPLAY_FRACTIONS),
                                   help="replay-buffer sizes of the replay sweep (fractions of all data seen)"),
     work: Path = typer.Option(Path("runs/bench"), help="cache of every stage"),
-    max_iters: int = typer.Option(6000, help="iteration cap of the from-scratch trainings"),
+    max_iters: int = typer.Option(MAX_ITERS, help="iteration cap of the from-scratch trainings"),
     backbone: str = typer.Option("small", help="small | lite0 | auto"),
     threads: int = typer.Option(1, help="torch threads for training (2 only on otherwise idle cores)"),
     retrain_teacher: bool = typer.Option(False, "--retrain-teacher",

@@ -10,6 +10,7 @@ from rich.table import Table
 
 from condo.commands.errors import fail
 from condo.commands.progress import console, progress_bar
+from server.training import MAX_ITERS
 
 
 def load_dataset_or_fail(data_dir: Path):
@@ -27,7 +28,7 @@ def train(
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
     backbone: str = typer.Option("small", help="small (from scratch) | lite0 (ImageNet) | auto"),
     scene: str = typer.Option(None, help="scene of a multi-scene dataset (default: the first)"),
-    max_iters: int = typer.Option(4000, help="hard iteration cap; early stopping usually ends sooner"),
+    max_iters: int = typer.Option(MAX_ITERS, help="hard iteration cap; early stopping usually ends sooner"),
     batch_size: int = typer.Option(32),
     seed: int = typer.Option(0),
     as_json: bool = typer.Option(False, "--json", help="print the manifest as JSON"),

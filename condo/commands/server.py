@@ -10,6 +10,7 @@ from pathlib import Path
 import typer
 
 from condo.commands.errors import fail
+from server.training import MAX_ITERS
 
 db_app = typer.Typer(help="Database schema (Alembic migrations).", no_args_is_help=True)
 scene_app = typer.Typer(help="Scenes the server serves.", no_args_is_help=True)
@@ -96,7 +97,7 @@ def db_upgrade(revision: str = typer.Argument("head", help="target revision")) -
 def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path segment)"),
                data_dir: Path = typer.Argument(..., help="labelled dataset (7-Scenes layout / condo.json)"),
                arch: str = typer.Option("posenet", help="posenet | posetransformer"),
-               max_iters: int = typer.Option(4000, help="cap of the initial training's iterations"),
+               max_iters: int = typer.Option(MAX_ITERS, help="cap of the initial training's iterations"),
                backbone: str = typer.Option("small", help="small | lite0 | auto"),
                teacher: str = typer.Option("hloc", help="teacher kind: hloc | retrieval | external | ..."),
                teacher_conf: str = typer.Option("{}", help="teacher settings as JSON"),

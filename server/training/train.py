@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from server.data.scans import Dataset, split_scan, split_validation
+from server.training import MAX_ITERS
 from server.training.evaluate import evaluate_model
 from server.training.samples import ImageCache, Sample, samples_from_frames
 from server.training.trainer import Trainer, lr_at, set_threads
@@ -36,7 +37,7 @@ default_conf: dict[str, Any] = {
     "lr": 1e-3,
     "weight_decay": 1e-4,
     "warmup_iters": 50,
-    "max_iters": 4000,        # hard cap; early stopping usually ends sooner
+    "max_iters": MAX_ITERS,   # hard cap; early stopping usually ends sooner
     "min_iters": 0,
     "eval_every": 200,
     "patience": 4,            # evaluations without a better validation error before stopping
