@@ -194,12 +194,18 @@ class Bench:
 
     def retrain(self, tag: str, samples: list, conf: dict) -> Path:
         """From scratch on S ∪ Δ; validation carved out of every scan's learnable frames, with the labels
-        the samples carry (so Re-train with teacher labels never early-stops on ground truth of Δ)."""
+        the samples carry (so Re-train with teacher labels never early-stops on ground truth of Δ).
+
+        Early stopping may not end it before the iteration at which Train-only converged: more data never
+        needs fewer iterations, and a noisy validation dip once stopped a posetransformer Re-train at half
+        of that (docs/results.md)."""
         from server.data.scans import split_validation
         from server.training.train import train_samples
 
         out = self.models / tag
         if not (out / "manifest.json").is_file():
+            floor = json.loads((self.train_only() / "manifest.json").read_text())["iterations"]
+            conf = {"min_iters": floor, **conf}
             frames = {s.image_path: s for s in samples}
             learn = [f for scan in self.dataset.scans if scan.scene in self.scenes()
                      for f in self.learn_and_heldout(scan)[0] if f.image_path in frames]

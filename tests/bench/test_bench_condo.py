@@ -81,3 +81,15 @@ def test_a_different_iteration_cap_or_backbone_gets_its_own_model_stages(smoke_d
 
     assert len({models(), models(max_iters=80), models(backbone="lite0")}) == 3
     assert models().parent == tmp_path  # the map and the labels, one level up, stay shared
+
+
+def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_run, smoke_dataset):
+    from bench.condo import Bench
+
+    _, work, _ = bench_run
+    bench = Bench(smoke_dataset, work / f"{smoke_dataset.name}-seed0", "posenet", 0,
+                  {"max_iters": 40, "backbone": "small"}, quiet=True)
+    floor = json.loads((bench.train_only() / "manifest.json").read_text())["iterations"]
+    # validating every iteration with patience 1, early stopping alone would end it at the first dip
+    run = bench.retrain("retrain-floor", bench.labelled(), {"max_iters": 60, "eval_every": 1, "patience": 1})
+    assert json.loads((run / "manifest.json").read_text())["iterations_run"] >= floor > 1
