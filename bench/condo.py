@@ -160,6 +160,7 @@ class Bench:
         unbounded run; likewise the full budget. So a sweep's default row is the main run, by its tag."""
         from server.training.replay import ReservoirBuffer
         from server.training.rounds import run_round
+        from shared.checkpoint import read_manifest
 
         tag = f"condo-{teacher}" + (f"-budget{multiplier:g}" if multiplier != 1 else "") + \
             (f"-replay{replay_fraction:g}" if replay_fraction != 1 else "")
@@ -186,9 +187,8 @@ class Bench:
                             "threads": self.train_conf.get("threads", 1)}
                     with self.timer(tag):
                         run_round(parent, data, extra, len(new), out, conf, update)
-            manifest = json.loads((out / "manifest.json").read_text())
             rounds.append({"round": k, "scan": scan.name, "num_new": len(new),
-                           "iterations": manifest["iterations"], "evaluation": self.evaluate(out)})
+                           "iterations": read_manifest(out)["iterations"], "evaluation": self.evaluate(out)})
             parent = out
         return {"final": parent, "rounds": rounds, "iterations": sum(r["iterations"] for r in rounds)}
 
@@ -197,15 +197,15 @@ class Bench:
         the samples carry (so Re-train with teacher labels never early-stops on ground truth of Δ).
 
         Early stopping may not end it before the iteration at which Train-only converged: more data never
-        needs fewer iterations, and a noisy validation dip once stopped a posetransformer Re-train at half
-        of that (docs/results.md)."""
+        needs fewer iterations, and a noisy validation dip once stopped a posetransformer Re-train at 3000
+        where its Train-only had needed 5200 (docs/results.md)."""
         from server.data.scans import split_validation
         from server.training.train import train_samples
+        from shared.checkpoint import read_manifest
 
         out = self.models / tag
         if not (out / "manifest.json").is_file():
-            floor = json.loads((self.train_only() / "manifest.json").read_text())["iterations"]
-            conf = {"min_iters": floor, **conf}
+            conf = {"min_iters": read_manifest(self.train_only())["iterations"], **conf}
             frames = {s.image_path: s for s in samples}
             learn = [f for scan in self.dataset.scans if scan.scene in self.scenes()
                      for f in self.learn_and_heldout(scan)[0] if f.image_path in frames]
@@ -321,6 +321,7 @@ def command(
 ) -> None:
     """Train-only vs ConDo vs Re-train with GT on held-out frames (paper Tables 1-2), with plots."""
     from server.data.synth import generate
+    from shared.checkpoint import read_manifest
 
     if arch not in ("posenet", "posetransformer"):
         fail(f"unknown arch {arch!r}")
@@ -349,7 +350,7 @@ def command(
     started = time.time()
     bench = Bench(data, work / f"{name}-seed{seed}", arch, seed,
                   {"max_iters": max_iters, "backbone": backbone, "threads": threads}, quiet=as_json)
-    train_only = bench.train_only()
+    train_only = read_manifest(bench.train_only())
     labels = bench.teacher_labels(teacher)
     condo = bench.condo(teacher)
     retrain_gt = bench.retrain("retrain_gt", bench.labelled() + bench.ground_truth_pool(), {})
@@ -358,13 +359,13 @@ def command(
         "train_only": _errors(condo["rounds"][0]["evaluation"]),
         "condo": _errors(condo["rounds"][-1]["evaluation"]),
         "retrain_gt": _errors(bench.evaluate(retrain_gt)),
-        "iterations": {"train_only": json.loads((train_only / "manifest.json").read_text())["iterations_run"],
-                       "condo": condo["iterations"],
-                       "retrain_gt": json.loads((retrain_gt / "manifest.json").read_text())["iterations_run"]},
-        "budget_b": json.loads((train_only / "manifest.json").read_text())["budget_b"],
+        "iterations": {"train_only": train_only["iterations_run"], "condo": condo["iterations"],
+                       "retrain_gt": read_manifest(retrain_gt)["iterations_run"]},
+        "budget_b": train_only["budget_b"],
         "teacher_accepted": {s: len(v) for s, v in labels.items()},
         "teacher_labels": bench.label_quality(teacher),
         "rounds": [{k: r[k] for k in ("round", "scan", "iterations")} | {"num_new": r.get("num_new", 0)} |
+                   _errors(r["evaluation"]) |
                    {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
                    for r in condo["rounds"]],
     }
@@ -372,11 +373,11 @@ def command(
         pool = [x for scan_labels in labels.values() for x in scan_labels]
         run = bench.retrain(f"retrain_teacher-{teacher}", bench.labelled() + pool, {})
         result["retrain_teacher"] = _errors(bench.evaluate(run))
-        result["iterations"]["retrain_teacher"] = json.loads((run / "manifest.json").read_text())["iterations_run"]
+        result["iterations"]["retrain_teacher"] = read_manifest(run)["iterations_run"]
     result["improvement"] = _ratio(result["train_only"], result["condo"])
     plot_dir = bench.models
     plot_rounds(condo, plot_dir / "rounds.png")
-    plot_trajectories(bench, {"Train-only": train_only, "ConDo": condo["final"]}, plot_dir / "trajectories.png")
+    plot_trajectories(bench, {"Train-only": bench.train_only(), "ConDo": condo["final"]}, plot_dir / "trajectories.png")
     result["plots"] = [str(plot_dir / "rounds.png"), str(plot_dir / "trajectories.png")]
 
     if sweep == "budget":

@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from condo.cli import app
+from shared.checkpoint import read_manifest
 
 ERRORS = {"median_m", "median_deg", "mean_m", "mean_deg"}
 
@@ -38,8 +39,8 @@ def test_each_reveal_gets_one_round_of_the_budgeted_iterations(bench_run):
     result, work, _ = bench_run
     rounds = result["rounds"][1:]
     assert [(r["scan"], r["num_new"]) for r in rounds] == list(result["teacher_accepted"].items())
-    (manifest,) = work.glob("*/posenet-small-cap*/train_only/manifest.json")
-    batch = json.loads(manifest.read_text())["batch_size"]  # a round keeps its parent's batch size
+    (train_only,) = work.glob("*/posenet-small-cap*/train_only")
+    batch = read_manifest(train_only)["batch_size"]  # a round keeps its parent's batch size
     for r in rounds:
         assert r["iterations"] == math.ceil(r["num_new"] * result["budget_b"] / batch)
     assert result["iterations"]["condo"] == sum(r["iterations"] for r in rounds)
@@ -89,7 +90,15 @@ def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_r
     _, work, _ = bench_run
     bench = Bench(smoke_dataset, work / f"{smoke_dataset.name}-seed0", "posenet", 0,
                   {"max_iters": 40, "backbone": "small"}, quiet=True)
-    floor = json.loads((bench.train_only() / "manifest.json").read_text())["iterations"]
+    floor = read_manifest(bench.train_only())["iterations"]
     # validating every iteration with patience 1, early stopping alone would end it at the first dip
     run = bench.retrain("retrain-floor", bench.labelled(), {"max_iters": 60, "eval_every": 1, "patience": 1})
-    assert json.loads((run / "manifest.json").read_text())["iterations_run"] >= floor > 1
+    assert read_manifest(run)["iterations_run"] >= floor > 1
+
+
+def test_every_round_reports_the_pooled_errors_after_it(bench_run):
+    result = bench_run[0]
+    for r in result["rounds"]:
+        assert all(set(r[role]) == ERRORS for role in ("train", "inference"))
+    assert result["rounds"][0]["inference"] == result["train_only"]["inference"]
+    assert result["rounds"][-1]["inference"] == result["condo"]["inference"]
