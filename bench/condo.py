@@ -40,6 +40,11 @@ def _errors(evaluation: dict) -> dict:
     return {role: {k: evaluation[role][k] for k in KEYS} for role in ("train", "inference")}
 
 
+def setting_dir(work: Path, data_name: str, seed: int) -> Path:
+    """The cache of one dataset and seed: its map and labels, and one folder per model setting."""
+    return work / f"{data_name}-seed{seed}"
+
+
 class Bench:
     """One benchmark setting: a dataset, an architecture, a work directory of cached stages."""
 
@@ -348,7 +353,7 @@ def command(
         name = data.name
     logging.basicConfig(level=logging.WARNING)
     started = time.time()
-    bench = Bench(data, work / f"{name}-seed{seed}", arch, seed,
+    bench = Bench(data, setting_dir(work, name, seed), arch, seed,
                   {"max_iters": max_iters, "backbone": backbone, "threads": threads}, quiet=as_json)
     train_only = read_manifest(bench.train_only())
     labels = bench.teacher_labels(teacher)

@@ -85,10 +85,10 @@ def test_a_different_iteration_cap_or_backbone_gets_its_own_model_stages(smoke_d
 
 
 def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_run, smoke_dataset):
-    from bench.condo import Bench
+    from bench.condo import Bench, setting_dir
 
     _, work, _ = bench_run
-    bench = Bench(smoke_dataset, work / f"{smoke_dataset.name}-seed0", "posenet", 0,
+    bench = Bench(smoke_dataset, setting_dir(work, smoke_dataset.name, 0), "posenet", 0,
                   {"max_iters": 40, "backbone": "small"}, quiet=True)
     floor = read_manifest(bench.train_only())["iterations"]
     # validating every iteration with patience 1, early stopping alone would end it at the first dip
