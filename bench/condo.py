@@ -201,8 +201,8 @@ class Bench:
         """From scratch on S ∪ Δ; validation carved out of every scan's learnable frames, with the labels
         the samples carry (so Re-train with teacher labels never early-stops on ground truth of Δ).
 
-        Early stopping may not end it before the iteration at which Train-only converged: more data never
-        needs fewer iterations, and a noisy validation dip once stopped a posetransformer Re-train at 3000
+        Early stopping may not end it before the iteration at which Train-only converged: more data should not
+        need fewer iterations, and a noisy validation dip once stopped a posetransformer Re-train at 3000
         where its Train-only had needed 5200 (docs/results.md)."""
         from server.data.scans import split_validation
         from server.training.train import train_samples
