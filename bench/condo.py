@@ -355,7 +355,8 @@ def command(
     started = time.time()
     bench = Bench(data, setting_dir(work, name, seed), arch, seed,
                   {"max_iters": max_iters, "backbone": backbone, "threads": threads}, quiet=as_json)
-    train_only = read_manifest(bench.train_only())
+    train_only_dir = bench.train_only()
+    train_only = read_manifest(train_only_dir)
     labels = bench.teacher_labels(teacher)
     condo = bench.condo(teacher)
     retrain_gt = bench.retrain("retrain_gt", bench.labelled() + bench.ground_truth_pool(), {})
@@ -382,7 +383,7 @@ def command(
     result["improvement"] = _ratio(result["train_only"], result["condo"])
     plot_dir = bench.models
     plot_rounds(condo, plot_dir / "rounds.png")
-    plot_trajectories(bench, {"Train-only": bench.train_only(), "ConDo": condo["final"]}, plot_dir / "trajectories.png")
+    plot_trajectories(bench, {"Train-only": train_only_dir, "ConDo": condo["final"]}, plot_dir / "trajectories.png")
     result["plots"] = [str(plot_dir / "rounds.png"), str(plot_dir / "trajectories.png")]
 
     if sweep == "budget":

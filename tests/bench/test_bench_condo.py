@@ -96,9 +96,18 @@ def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_r
     assert read_manifest(run)["iterations_run"] >= floor > 1
 
 
-def test_every_round_reports_the_pooled_errors_after_it(bench_run):
-    result = bench_run[0]
+def test_every_round_reports_the_pooled_errors_after_it(bench_run, smoke_dataset):
+    result, work, _ = bench_run
     for r in result["rounds"]:
         assert all(set(r[role]) == ERRORS for role in ("train", "inference"))
     assert result["rounds"][0]["inference"] == result["train_only"]["inference"]
     assert result["rounds"][-1]["inference"] == result["condo"]["inference"]
+    # the same numbers as `condo eval` of each round's checkpoint (docs/results.md quotes them as such)
+    (models,) = work.glob("*/posenet-small-cap*")
+    checkpoints = [models / "train_only"] + [models / "condo-gt" / f"round-{r['round']}" for r in result["rounds"][1:]]
+    for r, ckpt in zip(result["rounds"], checkpoints, strict=True):
+        evaluated = CliRunner().invoke(app, ["eval", str(ckpt), str(smoke_dataset), "--json"])
+        assert evaluated.exit_code == 0, evaluated.output
+        pooled = json.loads(evaluated.output)
+        for role in ("train", "inference"):
+            assert r[role] == pytest.approx({k: pooled[role][k] for k in ERRORS})
