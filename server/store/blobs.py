@@ -3,16 +3,26 @@
 The store (`server.store.objects`: the blob directory, ``<data dir>/blobs``, by default; a bucket with
 ``CONDO_STORE=s3``) writes atomically and durably, so once `put_blob` returns the bytes survive a crash.
 Writing the same bytes twice is a no-op. Every function takes the store or, as before, the blob directory.
+
+Blobs are shared by every image row with the same bytes (two scenes, or a row and a retry), so deleting one
+races with a writer whose row is about to reference it. The protocol (docs/input.md, "Deleting a shared
+blob"): the deleter moves the blob aside to its tombstone, *then* asks the database whether a row needs it,
+and deletes or moves it back (`delete_unless_referenced`); a writer, after its row commits, checks that the
+blob is still there and writes it again if not (`ensure_blob`). A row committed before the deleter's check
+is seen by it; one committed after finds the blob gone and rewrites it. Either way a committed row keeps
+its bytes.
 """
 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from pathlib import Path
 
 from server.store.objects import ObjectStore, as_store
 
 EXTENSIONS = {"image/jpeg": "jpg", "image/png": "png"}
+TOMBSTONE = ".tomb"  # suffix of a blob a deleter has moved aside (one per key; `tombstone_of` inverts it)
 
 
 def blob_relpath(sha256: str, content_type: str) -> str:
@@ -31,6 +41,40 @@ def put_blob(store: ObjectStore | Path, data: bytes, content_type: str,
         return sha, rel
     store.put(rel, data)
     return sha, rel
+
+
+def ensure_blob(store: ObjectStore | Path, rel: str, data: bytes) -> bool:
+    """After the row that references ``rel`` has committed: write the bytes again if a concurrent deleter
+    removed them meanwhile. Returns whether it had to."""
+    store = as_store(store)
+    if store.exists(rel):
+        return False
+    store.put(rel, data)
+    return True
+
+
+def delete_unless_referenced(store: ObjectStore | Path, rel: str, referenced: Callable[[], bool]) -> bool:
+    """Delete blob ``rel`` unless ``referenced()`` (a fresh database read) says a row needs it: moved to its
+    tombstone first, checked after the move, then deleted or moved back (checked before the move too, so a
+    blob in use is never moved). Returns whether it is gone."""
+    store = as_store(store)
+    if referenced():
+        return False
+    tomb = rel + TOMBSTONE
+    try:
+        store.move(rel, tomb)
+    except FileNotFoundError:
+        return True
+    if referenced():
+        store.move(tomb, rel)
+        return False
+    store.delete(tomb)
+    return True
+
+
+def tombstone_of(key: str) -> str | None:
+    """The blob key a tombstone stands for, or None when ``key`` is no tombstone."""
+    return key[:-len(TOMBSTONE)] if key.endswith(TOMBSTONE) else None
 
 
 def read_blob(store: ObjectStore | Path, rel: str) -> bytes:

@@ -27,6 +27,7 @@ from sqlalchemy import delete, func, or_, select
 
 from server.core.config import Settings
 from server.core.db import Database
+from server.store.blobs import delete_unless_referenced, tombstone_of
 from server.store.objects import ObjectStore, blob_store, model_store
 from server.store.tables import (
     IdempotencyKey,
@@ -81,14 +82,33 @@ def collect(db: Database, settings: Settings) -> Collected:
 
 
 def _orphan_blobs(db: Database, blobs: ObjectStore, grace_s: float) -> int:
+    """Blobs no row references, older than the grace (`delete_unless_referenced`: an upload committing its
+    row meanwhile keeps its blob), and leftovers: temporary files of interrupted writes; tombstones of a
+    deleter that died between its move and its check (moved back when a row references the blob)."""
     with db.session() as s:
         referenced = set(s.scalars(select(Image.blob_path).where(Image.blob_deleted_at.is_(None))))
+
+    def still_referenced(key: str) -> bool:
+        with db.session() as s:
+            return s.scalar(select(func.count()).select_from(Image).where(
+                Image.blob_path == key, Image.blob_deleted_at.is_(None))) > 0
+
     cutoff, gone = time.time() - grace_s, 0
     for info in list(blobs.list()):
         if info.mtime > cutoff:
             continue
-        if info.key.rpartition("/")[2].startswith(TMP_PREFIX) or info.key not in referenced:
+        original = tombstone_of(info.key)
+        if info.key.rpartition("/")[2].startswith(TMP_PREFIX):
             blobs.delete(info.key)
+            gone += 1
+        elif original is not None:
+            if still_referenced(original) and not blobs.exists(original):
+                blobs.move(info.key, original)
+            else:
+                blobs.delete(info.key)
+                gone += 1
+        elif info.key not in referenced and delete_unless_referenced(blobs, info.key,
+                                                                     lambda k=info.key: still_referenced(k)):
             gone += 1
     return gone
 

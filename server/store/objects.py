@@ -50,6 +50,7 @@ class ObjectStore(Protocol):
     def stat(self, key: str) -> ObjectInfo | None: ...
     def exists(self, key: str) -> bool: ...
     def delete(self, key: str) -> None: ...  # a missing key is not an error
+    def move(self, src: str, dst: str) -> None: ...  # atomic on LocalStore; dst's mtime becomes now
     def delete_prefix(self, prefix: str) -> None: ...
     def list(self, prefix: str = "") -> Iterator[ObjectInfo]: ...
     def children(self, prefix: str) -> set[str]: ...  # names one level below prefix ("v1", "v2", ...)
@@ -123,6 +124,14 @@ class LocalStore:
 
     def delete(self, key: str) -> None:
         self.path(key).unlink(missing_ok=True)
+
+    def move(self, src: str, dst: str) -> None:
+        """Rename (FileNotFoundError when ``src`` is missing); ``dst``'s mtime is set to now."""
+        source, dest = self.path(src), self.path(dst)
+        make_dirs(dest.parent)
+        os.replace(source, dest)
+        os.utime(dest)
+        fsync_dir(dest.parent)
 
     def delete_prefix(self, prefix: str) -> None:
         shutil.rmtree(self.path(prefix), ignore_errors=True)
@@ -230,6 +239,14 @@ class S3Store:
 
     def delete(self, key: str) -> None:
         self.client.delete_object(Bucket=self.bucket, Key=self._key(key))
+
+    def move(self, src: str, dst: str) -> None:
+        """Server-side copy, then delete of ``src`` (S3 has no rename); FileNotFoundError when it is missing."""
+        if self.stat(src) is None:
+            raise FileNotFoundError(self.uri(src))
+        self.client.copy_object(Bucket=self.bucket, Key=self._key(dst),
+                                CopySource={"Bucket": self.bucket, "Key": self._key(src)})
+        self.delete(src)
 
     def delete_prefix(self, prefix: str) -> None:
         keys = [info.key for info in self.list(prefix.rstrip("/") + "/")]

@@ -24,7 +24,7 @@ import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from server.store.blobs import delete_blob
+from server.store.blobs import delete_unless_referenced
 from server.store.objects import ObjectStore
 from server.store.tables import (
     ACCEPTED_UNUSED,
@@ -159,17 +159,24 @@ def referenced_ids(s: Session) -> tuple[set[int], int | None]:
 
 def delete_evicted_blobs(s: Session, blobs: ObjectStore | Path) -> int:
     """Delete the files (``blobs``: the blob store, or its directory) of evicted images that no unfinished
-    round references and no other image row still in use shares (blobs are content-addressed). Marks them
-    in the caller's transaction; returns the count."""
+    round references and no other image row may still need (blobs are content-addressed, so another scene's
+    row, or an upload committing right now, can share one: `server.store.blobs.delete_unless_referenced`).
+    Marks them in the caller's transaction; returns the count."""
     referenced, legacy = referenced_ids(s)
+
+    def in_use(image_id: int, round_id: int | None) -> bool:
+        return image_id in referenced or (legacy is not None and round_id is not None and round_id <= legacy)
+
+    def needed_by_another(im: Image) -> bool:
+        others = s.execute(select(Image.id, Image.status, Image.round_id).where(
+            Image.blob_path == im.blob_path, Image.id != im.id, Image.blob_deleted_at.is_(None))).all()
+        return any(status != EVICTED or in_use(i, r) for i, status, r in others)
+
     gone = 0
-    for im in s.scalars(select(Image).where(Image.status == EVICTED, Image.blob_deleted_at.is_(None))):
-        if im.id in referenced or (legacy is not None and im.round_id is not None and im.round_id <= legacy):
+    for im in s.scalars(select(Image).where(Image.status == EVICTED, Image.blob_deleted_at.is_(None))).all():
+        if in_use(im.id, im.round_id):
             continue
-        shared = s.scalar(select(func.count()).select_from(Image).where(
-            Image.blob_path == im.blob_path, Image.id != im.id, Image.status != EVICTED))
-        if not shared:
-            delete_blob(blobs, im.blob_path)
+        delete_unless_referenced(blobs, im.blob_path, lambda im=im: needed_by_another(im))
         im.blob_deleted_at = utcnow()
         gone += 1
     return gone

@@ -31,7 +31,7 @@ from server.api.errors import ApiError, responses
 from server.core.config import Settings
 from server.core.db import Database
 from server.store import group_commit
-from server.store.blobs import put_blob
+from server.store.blobs import ensure_blob, put_blob
 from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, reserve_key
 from server.store.images import StoredBlob, create_upload
 from server.store.objects import blob_store
@@ -136,6 +136,18 @@ def _check_and_write_blob(settings: Settings, data: bytes, sha: str, info: image
                       width=info.width, height=info.height)
 
 
+async def _ensure_blob(settings: Settings, rel: str, data: bytes) -> None:
+    """`ensure_blob` after the row committed (docs/input.md, "Deleting a shared blob"): a stat of a local
+    file costs microseconds, so only a remote store's goes to the thread pool."""
+    store = blob_store(settings)
+    if store.local_path(rel) is not None:
+        rewritten = ensure_blob(store, rel, data)
+    else:
+        rewritten = await run_in_threadpool(ensure_blob, store, rel, data)
+    if rewritten:
+        logger.warning("blob %s was deleted by a concurrent eviction as its row committed; written again", rel)
+
+
 def _store(scene: str, blob: StoredBlob, meta: ImageMetadata, idem: IdempotentRequest | None, session):
     """One unit of a group commit (a concurrent upload of the same bytes on another backend is a
     duplicate: `create_upload` inserts with ON CONFLICT DO NOTHING)."""
@@ -237,6 +249,8 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
         blob = await run_in_threadpool(_check_and_write_blob, settings, data, sha, info)
         answer = await _write(writer, lambda s: _store(scene, blob, meta, idem, s))
         reserved = False  # the key row now holds the answer
+        if not answer.duplicate:  # a deleter of another row with these bytes may have raced our commit
+            await _ensure_blob(settings, blob.blob_path, data)
         logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, info.content_type,
                     info.width, info.height, len(data), ", duplicate" if answer.duplicate else "")
         return JSONResponse(answer.model_dump(), status_code=201)

@@ -78,6 +78,14 @@ def test_delete_removes_the_object(store):
     assert not store.exists("a/b.bin")
 
 
+def test_move_renames_the_object_and_a_missing_source_is_file_not_found(store):
+    store.put("ab/x.jpg", b"bytes")
+    store.move("ab/x.jpg", "ab/x.jpg.tomb")
+    assert not store.exists("ab/x.jpg") and store.get("ab/x.jpg.tomb") == b"bytes"
+    with pytest.raises(FileNotFoundError):
+        store.move("ab/x.jpg", "ab/y.jpg")
+
+
 def test_put_file_streams_a_file_and_sha256_matches(store, tmp_path):
     data = os.urandom(3 << 20)  # several read chunks
     (tmp_path / "w.pt").write_bytes(data)

@@ -1,0 +1,121 @@
+"""Deleting a blob that another row may share (docs/input.md, "Deleting a shared blob"): blobs are
+content-addressed, so the same bytes uploaded to two scenes are one file. Eviction in one scene and the
+orphan sweep must never take the bytes of a row that commits in another, whatever the interleaving.
+Real SQLite, real files; the interleavings are the ones a concurrent writer can produce."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+
+import cv2
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from server.core.config import Settings
+from server.core.db import Database, upgrade
+from server.store import gc, pool
+from server.store.blobs import TOMBSTONE, delete_unless_referenced, ensure_blob, put_blob
+from server.store.images import StoredBlob, create_upload
+from server.store.objects import LocalStore
+from server.store.tables import EVICTED, Image, Scene
+from shared.schemas import ImageMetadata
+
+
+@pytest.fixture
+def settings(tmp_path) -> Settings:
+    s = Settings(data_dir=tmp_path / "data", gc_grace_s=0, _env_file=None)
+    upgrade(s.db_url)
+    return s
+
+
+@pytest.fixture
+def db(settings):
+    database = Database(settings.db_url)
+    with database.write() as s:
+        for name in ("a", "b"):
+            s.add(Scene(name=name, dataset_dir="/d", teacher_kind="gt", map_path="", arch="posenet"))
+    yield database
+    database.dispose()
+
+
+@pytest.fixture
+def store(settings) -> LocalStore:
+    return LocalStore(settings.blob_dir)
+
+
+def jpeg() -> bytes:
+    pixels = np.random.default_rng(7).integers(0, 255, size=(24, 32, 3), dtype=np.uint8)
+    return cv2.imencode(".jpg", pixels)[1].tobytes()
+
+
+def upload_row(db: Database, scene: str, data: bytes, rel: str) -> int:
+    blob = StoredBlob(sha256=hashlib.sha256(data).hexdigest(), blob_path=rel, content_type="image/jpeg",
+                      size=len(data), width=32, height=24)
+    with db.write() as s:
+        return create_upload(s, scene, blob, ImageMetadata()).id
+
+
+def evicted_row(db: Database, data: bytes, rel: str) -> int:
+    """Scene a's copy of the bytes, dropped by the reservoir and not needed by any round."""
+    image_id = upload_row(db, "a", data, rel)
+    with db.write() as s:
+        s.get(Image, image_id).status = EVICTED
+    return image_id
+
+
+def test_an_upload_that_commits_after_another_scene_evicted_its_bytes_gets_them_back(db, store):
+    data = jpeg()
+    _, rel = put_blob(store, data, "image/jpeg")
+    evicted_row(db, data, rel)
+    put_blob(store, data, "image/jpeg")  # scene b's upload: the same bytes are there, nothing written
+    with db.write() as s:  # scene a's round deletes its evicted blobs before b's row commits
+        assert pool.delete_evicted_blobs(s, store) == 1
+    assert not store.exists(rel)
+    upload_row(db, "b", data, rel)
+    assert ensure_blob(store, rel, data)  # the writer's check after its commit writes the bytes again
+    assert store.get(rel) == data
+
+
+def test_a_row_that_commits_between_the_move_and_the_check_keeps_its_blob(db, store):
+    data = jpeg()
+    _, rel = put_blob(store, data, "image/jpeg")
+    checks = []
+
+    def referenced() -> bool:
+        checks.append(store.exists(rel))
+        if len(checks) == 2:  # after the move: scene b's row commits right now
+            upload_row(db, "b", data, rel)
+        with db.session() as s:
+            return s.scalar(select(Image.id).where(Image.blob_path == rel)) is not None
+
+    assert not delete_unless_referenced(store, rel, referenced)
+    assert checks == [True, False]  # checked before the move, and again after it
+    assert store.get(rel) == data and not store.exists(rel + TOMBSTONE)
+
+
+def test_eviction_keeps_a_blob_another_scene_still_uses(db, store):
+    data = jpeg()
+    _, rel = put_blob(store, data, "image/jpeg")
+    evicted_row(db, data, rel)
+    upload_row(db, "b", data, rel)
+    with db.write() as s:
+        pool.delete_evicted_blobs(s, store)
+    assert store.get(rel) == data
+
+
+def test_gc_moves_back_the_tombstone_of_a_deleter_that_died_before_its_check(db, store, settings):
+    data = jpeg()
+    _, rel = put_blob(store, data, "image/jpeg")
+    upload_row(db, "b", data, rel)
+    store.move(rel, rel + TOMBSTONE)  # the deleter moved it aside, then was killed
+    _, lone = put_blob(store, b"no row has these bytes", "image/jpeg")
+    store.move(lone, lone + TOMBSTONE)
+    old = time.time() - 60
+    for key in (rel + TOMBSTONE, lone + TOMBSTONE):
+        os.utime(store.path(key), (old, old))
+    collected = gc.collect(db, settings)
+    assert store.get(rel) == data and not store.exists(rel + TOMBSTONE)
+    assert not store.exists(lone + TOMBSTONE) and collected.orphan_blobs == 1
