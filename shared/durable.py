@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -86,3 +87,16 @@ def publish_dir(staging: Path, final: Path) -> None:
     """
     os.rename(staging, final)
     fsync_dir(Path(final).parent)
+
+
+def copy_tree(src: Path, dest: Path) -> None:
+    """Copy ``src``'s files into the existing ``dest``, fsyncing each and then ``dest`` (a staging copy)."""
+    for path in Path(src).iterdir():
+        if path.is_file():
+            shutil.copyfile(path, dest / path.name)
+            fsync_file(dest / path.name)
+    fsync_dir(dest)
+
+
+def mkdtemp(parent: Path) -> Path:
+    return Path(tempfile.mkdtemp(dir=parent, prefix=TMP_PREFIX))

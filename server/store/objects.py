@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from shared.durable import TMP_PREFIX, atomic_open, atomic_write, fsync_dir, fsync_file, publish_dir
+from shared.durable import atomic_open, atomic_write, fsync_dir, publish_dir
 
 CHUNK = 1 << 20
 
@@ -345,16 +344,3 @@ def model_store(settings) -> ObjectStore:
 def as_store(where: ObjectStore | Path | str) -> ObjectStore:
     """A store given one, or the `LocalStore` of a directory (callers that pass a path keep working)."""
     return LocalStore(Path(where)) if isinstance(where, (str, os.PathLike)) else where
-
-
-def copy_tree(src: Path, dest: Path) -> None:
-    """Copy ``src``'s files into the existing ``dest``, fsyncing each and then ``dest`` (a staging copy)."""
-    for path in Path(src).iterdir():
-        if path.is_file():
-            shutil.copyfile(path, dest / path.name)
-            fsync_file(dest / path.name)
-    fsync_dir(dest)
-
-
-def mkdtemp(parent: Path) -> Path:
-    return Path(tempfile.mkdtemp(dir=parent, prefix=TMP_PREFIX))

@@ -34,11 +34,11 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server.core.db import lock_scene
-from server.store.objects import LocalStore, ObjectStore, as_store, copy_tree, mkdtemp
+from server.store.objects import LocalStore, ObjectStore, as_store
 from server.store.tables import ModelVersionRow, Scene
 from shared import signing
 from shared.checkpoint import MANIFEST, ONNX, WEIGHTS, read_manifest, sha256_file
-from shared.durable import atomic_write
+from shared.durable import atomic_write, copy_tree, mkdtemp
 from shared.schemas import FileInfo, ModelVersion
 from shared.signing import DEFAULT_KEY_FILE
 
