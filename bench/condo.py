@@ -134,6 +134,8 @@ def command(
     work: Path = typer.Option(Path("runs/bench"), help="cache of every stage"),
     max_iters: int = typer.Option(MAX_ITERS, help="iteration cap of the from-scratch trainings"),
     backbone: str = typer.Option("small", help="small | lite0 | auto"),
+    batch_size: int = typer.Option(32, "--batch-size", help="training batch of every model (rounds take "
+                                                            "their parent's); iterations follow the budget rule"),
     threads: int = typer.Option(1, help="torch threads for training (2 only on otherwise idle cores)"),
     retrain_teacher: bool = typer.Option(False, "--retrain-teacher",
                                          help="also Re-train from scratch on S ∪ Δ with the teacher's labels"),
@@ -159,6 +161,8 @@ def command(
         fail(f"--teachers {teachers!r}: choose from {', '.join(TEACHERS)}")
     replay_fractions = _number_list("--fractions", fractions, 1, "0.1,0.5")
     seed_list = _seed_list(seeds) if seeds is not None else [seed]
+    if batch_size < 1:
+        fail(f"--batch-size must be at least 1, not {batch_size}")
     if data is None and preset not in PRESETS:
         fail(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if data is not None and not data.is_dir():
@@ -174,7 +178,8 @@ def command(
                 with progress_bar(f"synth {preset} (seed {s})", None) as update:
                     generate(preset, data_dir, seed=s, progress=lambda d, t: update(d, t))
         bench = Bench(data_dir, setting_dir(work, name, s), arch, s,
-                      {"max_iters": max_iters, "backbone": backbone, "threads": threads}, quiet=False)
+                      {"max_iters": max_iters, "backbone": backbone, "threads": threads,
+                       "batch_size": batch_size}, quiet=False)
         result = {"preset": name, "arch": arch} | measure(bench, teacher, retrain_teacher, train_iterated)
         if sweep is not None:
             result.update(sweeps.run(bench, sweep, teacher, multipliers, sweep_teachers, replay_fractions))

@@ -50,9 +50,12 @@ class Bench:
     @property
     def models(self) -> Path:
         """Where this setting's trained stages live: named by what shapes a model (architecture, backbone,
-        iteration cap), so a rerun with another cap trains anew instead of reusing a stale stage.
-        The map and the teacher's labels depend on none of these and are shared one level up."""
-        return self.work / f"{self.arch}-{self.train_conf['backbone']}-cap{self.train_conf['max_iters']}"
+        iteration cap, batch when not the default 32), so a rerun with another cap trains anew instead of
+        reusing a stale stage. The map and the teacher's labels depend on none of these and are shared one
+        level up."""
+        batch = self.train_conf.get("batch_size", 32)
+        return self.work / (f"{self.arch}-{self.train_conf['backbone']}-cap{self.train_conf['max_iters']}"
+                            + (f"-b{batch}" if batch != 32 else ""))
 
     # --- data -------------------------------------------------------------------------------------------
     def scenes(self) -> list[str]:

@@ -44,7 +44,7 @@ def new_scene_run(smoke_dataset, tmp_path_factory):
     data = _two_scenes(smoke_dataset, tmp_path_factory.mktemp("two-scenes") / "two-scenes")
     work = tmp_path_factory.mktemp("bench")
     args = ["bench", "condo", "--data", str(data), "--arch", "posetransformer", "--teacher", "gt",
-            "--max-iters", "40", "--work", str(work)]
+            "--max-iters", "40", "--batch-size", "8", "--work", str(work)]
     result = CliRunner().invoke(app, [*args, "--json"])
     assert result.exit_code == 0, result.output
     return json.loads(result.stdout), args
