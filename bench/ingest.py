@@ -5,7 +5,14 @@ data dir with one registered scene, durability on (blob fsync + synchronous=FULL
 (b) `bare_app`, a pure ASGI app that reads the whole body and answers 201 with a small JSON. K client
 threads (one `httpx.Client` each) post real JPEG bodies for a bounded duration; every body is distinct (a
 JPEG comment segment carries a counter), so the server never takes its duplicate shortcut. The ratio is
-(a)'s acknowledged uploads per second over (b)'s; ``load`` is the machine's load average after the runs.
+(a)'s acknowledged uploads per second over (b)'s; ``load`` is the machine's load average after the runs;
+``cpu_ms`` is each server process's CPU time (user + system, all its threads, from ``/proc/PID/stat``) per
+acknowledged upload. Both servers run the same uvicorn configuration (`server_options`: httptools + uvloop
+when installed), so the ratio compares the application, not two HTTP stacks.
+
+``CONDO_BENCH_PROFILE=DIR`` runs the real server under cProfile (event-loop thread only) and writes
+``DIR/real.prof`` when it stops; read it with ``python -m pstats DIR/real.prof``. The numbers of a
+profiled run are not the measurement (cProfile roughly doubles the CPU per call).
 
 ```bash
 condo bench ingest --clients 32 --seconds 20 --json
@@ -19,6 +26,7 @@ import itertools
 import json
 import os
 import secrets
+import signal
 import statistics
 import subprocess
 import sys
@@ -170,14 +178,29 @@ def prepare_data_dir(data_dir: Path) -> None:
 
 
 def start(kind: str, data_dir: Path, port: int, token: str) -> subprocess.Popen:
+    from condo.commands.server import server_options
     from condo.demo.services import service_env
 
     env = service_env(data_dir, token, "bench-admin-" + secrets.token_urlsafe(8), {"auto_rounds": "false"})
     if kind == "real":
         args = ["-m", "condo.cli", "serve", "--port", str(port), "--log-level", "warning"]
-    else:
-        args = ["-m", "uvicorn", "bench.ingest:bare_app", "--port", str(port), "--log-level", "warning"]
+        if profile_dir := os.environ.get("CONDO_BENCH_PROFILE"):
+            Path(profile_dir).mkdir(parents=True, exist_ok=True)
+            args = ["-m", "cProfile", "-o", str(Path(profile_dir) / "real.prof"), *args]
+    else:  # the same loop and HTTP parser `condo serve` picks
+        opts = server_options()
+        args = ["-m", "uvicorn", "bench.ingest:bare_app", "--port", str(port), "--log-level", "warning",
+                "--loop", opts["loop"], "--http", opts["http"]]
     return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdin=subprocess.DEVNULL)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, all its threads (Linux ``/proc``; 0.0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def run(conf: dict | None = None) -> dict:
@@ -197,14 +220,20 @@ def run(conf: dict | None = None) -> dict:
             try:
                 wait_up(f"http://127.0.0.1:{port}", proc)
                 path = f"/v1/scenes/{SCENE}/images"
+                cpu0 = cpu_seconds(proc.pid)
                 results[kind] = drive(f"http://127.0.0.1:{port}", token, conf["clients"], conf["seconds"], jpeg,
                                       path).summary()
-            finally:
-                proc.terminate()
-                proc.wait(20)
+                results[kind]["cpu_ms"] = round(1e3 * (cpu_seconds(proc.pid) - cpu0)
+                                                / max(results[kind]["acknowledged"], 1), 2)
+            finally:  # SIGINT: uvicorn re-raises the signal it caught, and cProfile dumps on KeyboardInterrupt
+                proc.send_signal(signal.SIGINT if os.environ.get("CONDO_BENCH_PROFILE") else signal.SIGTERM)
+                proc.wait(60)
     results["ratio"] = round(results["real"]["per_s"] / max(results["bare"]["per_s"], 1e-9), 3)
     results["load"] = [round(x, 2) for x in os.getloadavg()]  # 1/5/15-min load after the runs: how shared the CPU was
     results["conf"] = conf
+    from condo.commands.server import server_options
+
+    results["uvicorn"] = server_options()  # the loop and HTTP parser both servers ran
     return results
 
 
@@ -222,5 +251,6 @@ def command(clients: int = typer.Option(default_conf["clients"], help="concurren
     for kind in ("bare", "real"):
         r = results[kind]
         typer.echo(f"{kind:5s} {r['per_s']:7.1f}/s  p50 {r['p50_ms']} ms  p99 {r['p99_ms']} ms  "
+                   f"server CPU {r['cpu_ms']} ms/upload  "
                    f"({r['acknowledged']}/{r['requests']} acknowledged, errors {r['errors']})")
     typer.echo(f"ratio real/bare: {results['ratio']:.2f}  (load {results['load']})")

@@ -25,6 +25,18 @@ def _logging(level: str, fmt: str = "text") -> None:
     configure(level, fmt)
 
 
+def server_options() -> dict[str, str]:
+    """uvicorn's event loop and HTTP parser: uvloop and httptools when installed (``uvicorn[standard]``,
+    in the server extra), else asyncio and pure-Python h11. `condo bench ingest` runs its bare endpoint
+    with the same two, so its ratio compares applications, not HTTP stacks (docs/input.md, "Ingest")."""
+    import importlib.util
+
+    def have(module: str) -> bool:
+        return importlib.util.find_spec(module) is not None
+
+    return {"loop": "uvloop" if have("uvloop") else "asyncio", "http": "httptools" if have("httptools") else "h11"}
+
+
 def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
           port: int = typer.Option(8000, help="TCP port"),
           log_level: str = typer.Option("info")) -> None:
@@ -43,7 +55,7 @@ def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
         fail(str(e))
     # json: uvicorn's own loggers (access lines included) go through our root handler, not its config
     extra = {"log_config": None} if settings.log_format == "json" else {}
-    uvicorn.run(app, host=host, port=port, log_level=log_level.lower(), **extra)
+    uvicorn.run(app, host=host, port=port, log_level=log_level.lower(), **server_options(), **extra)
 
 
 def worker(log_level: str = typer.Option("info"),
