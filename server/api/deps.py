@@ -15,8 +15,9 @@ Auth runs before parsing: FastAPI reads and parses a route's body *before* it so
 a dependency alone cannot refuse a tokenless 6 MB JSON body cheaply. `AuthMiddleware` (pure ASGI,
 installed by `create_app`) checks the bearer token of every ``/v1/...`` request from its headers alone
 (``/v1/admin/...`` needs the admin token, the rest a client token) and answers 401/403 without reading a
-byte of the body. The `ClientAuth`/`AdminAuth` dependencies run the same `authenticate` again (a few
-constant-time compares) to hand the route its principal and to declare the bearer scheme in the OpenAPI.
+byte of the body. It leaves its answer (role, principal) in the request's scope state, where the
+`ClientAuth`/`AdminAuth` dependencies take it (they still declare the bearer scheme in the OpenAPI, and
+run `authenticate` themselves only for a request the middleware did not see).
 There is no request-scoped session: a write transaction holds SQLite's lock and must not span the
 reading of a body, so routes open one per unit of work (docs/api.md).
 """
@@ -53,6 +54,7 @@ Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
 CHALLENGE = {"WWW-Authenticate": "Bearer"}
+AUTHENTICATED = "condo_auth"  # scope["state"] key: (Role, principal id) that `AuthMiddleware` found
 
 
 def authenticate(settings: Settings, scheme: str | None, token: str | None, needed: Role) -> str:
@@ -96,7 +98,7 @@ class AuthMiddleware:
             header = next((v for k, v in scope["headers"] if k == b"authorization"), None)
             scheme, token = parse_authorization(header.decode("latin-1") if header is not None else None)
             try:
-                authenticate(self.settings, scheme, token, needed)
+                principal = authenticate(self.settings, scheme, token, needed)
             except ApiError as e:
                 body = error_bytes(e.error, e.detail)
                 headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
@@ -105,17 +107,26 @@ class AuthMiddleware:
                 await send({"type": "http.response.start", "status": e.status, "headers": headers})
                 await send({"type": "http.response.body", "body": body})
                 return
+            scope.setdefault("state", {})[AUTHENTICATED] = (needed, principal)
         await self.app(scope, receive, send)
 
 
-async def require_client(settings: SettingsDep, credentials: Credentials) -> str:
-    return authenticate(settings, credentials and credentials.scheme, credentials and credentials.credentials,
-                        Role.client)
+def _principal(request: Request, credentials: HTTPAuthorizationCredentials | None, needed: Role) -> str:
+    """The middleware's answer for this request when it checked the same role (it always does under
+    ``/v1``), else `authenticate` on the credentials (one dependency less to solve per request)."""
+    found = request.scope.get("state", {}).get(AUTHENTICATED)
+    if found is not None and found[0] is needed:
+        return found[1]
+    return authenticate(request.app.state.settings, credentials and credentials.scheme,
+                        credentials and credentials.credentials, needed)
 
 
-async def require_admin(settings: SettingsDep, credentials: Credentials) -> str:
-    return authenticate(settings, credentials and credentials.scheme, credentials and credentials.credentials,
-                        Role.admin)
+async def require_client(request: Request, credentials: Credentials) -> str:
+    return _principal(request, credentials, Role.client)
+
+
+async def require_admin(request: Request, credentials: Credentials) -> str:
+    return _principal(request, credentials, Role.admin)
 
 
 ClientAuth = Annotated[str, Depends(require_client)]

@@ -20,9 +20,9 @@ import contextvars
 import datetime as dt
 import json
 import logging
+import random
 import re
 import sys
-import uuid
 
 REQUEST_ID_HEADER = "X-Request-ID"
 LOG_FORMATS = ("text", "json")
@@ -85,7 +85,8 @@ class RequestIdMiddleware:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         given = next((v for k, v in scope["headers"] if k == b"x-request-id"), b"").decode("latin-1")
-        rid = given if _VALID_ID.fullmatch(given) else uuid.uuid4().hex
+        # a made id needs to be unique, not secret: 128 bits of the process's PRNG (no system call per request)
+        rid = given if given and _VALID_ID.fullmatch(given) else f"{random.getrandbits(128):032x}"
         token = request_id.set(rid)
 
         async def send_with_id(message):

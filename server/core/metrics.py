@@ -95,6 +95,17 @@ class MetricsMiddleware:
 
     def __init__(self, app, metrics: HttpMetrics, templates: RouteTemplates, upload_route: tuple[str, str]):
         self.app, self.metrics, self.templates, self.upload_route = app, metrics, templates, upload_route
+        self._series: dict[tuple[str, str, str], tuple] = {}  # (method, route, status) -> labelled children
+
+    def _children(self, method: str, route: str, code: str) -> tuple:
+        """The counter and histogram children of one label set, looked up once (``labels()`` builds and
+        locks on every call); as bounded as the series themselves."""
+        found = self._series.get((method, route, code))
+        if found is None:
+            found = self._series[(method, route, code)] = (
+                self.metrics.requests.labels(method, route, code), self.metrics.latency.labels(method, route, code),
+                self.metrics.upload_bytes.labels(code) if (method, route) == self.upload_route else None)
+        return found
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -119,11 +130,11 @@ class MetricsMiddleware:
         try:
             await self.app(scope, counting_receive, recording_send)
         finally:
-            code = str(status)
-            self.metrics.requests.labels(scope["method"], route, code).inc()
-            self.metrics.latency.labels(scope["method"], route, code).observe(time.perf_counter() - started)
-            if (scope["method"], route) == self.upload_route:
-                self.metrics.upload_bytes.labels(code).observe(received)
+            requests, latency, upload_bytes = self._children(scope["method"], route, str(status))
+            requests.inc()
+            latency.observe(time.perf_counter() - started)
+            if upload_bytes is not None:
+                upload_bytes.observe(received)
 
 
 class PoolCollector(Collector):

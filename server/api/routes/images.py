@@ -10,15 +10,17 @@ written before every check passed. A full disk (blob or database) is 507 `insuff
 
 from __future__ import annotations
 
+import asyncio
+import contextvars
 import functools
 import hashlib
 import json
 import logging
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Request
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
@@ -26,7 +28,7 @@ from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
 from server.api import imagecheck
-from server.api.deps import ClientAuth, DatabaseDep, SettingsDep, existing_scene
+from server.api.deps import ClientAuth, existing_scene
 from server.api.errors import ApiError, responses
 from server.core.config import Settings
 from server.core.db import Database
@@ -70,10 +72,11 @@ MetadataHeader = Annotated[str | None, Header(
 _known_scenes: weakref.WeakKeyDictionary[Database, set[str]] = weakref.WeakKeyDictionary()
 
 
-async def upload_scene(scene: str, db: DatabaseDep) -> str:
+async def upload_scene(scene: str, request: Request) -> str:
     """The ``{scene}`` of an upload, 404 `unknown_scene` if there is none (`existing_scene`). The upload
     needs only the name, and scenes are never deleted, so a scene found once is remembered per database
     in this process: later uploads skip the query and its thread hop (docs/input.md, "Ingest")."""
+    db = request.app.state.db
     known = _known_scenes.setdefault(db, set())
     if scene not in known:
         await existing_scene(scene, db)
@@ -117,6 +120,16 @@ def _storage_full(e: BaseException) -> ApiError:
     logger.error("upload refused, storage full: %s", e)
     return ApiError(507, "insufficient_storage", "the server is out of storage space; retry later "
                     "(nothing of this upload was stored)", {"Retry-After": "60"})
+
+
+_blob_threads = ThreadPoolExecutor(max_workers=32, thread_name_prefix="condo-upload")  # decode + fsync
+
+
+async def _in_thread(fn, *args):
+    """``fn(*args)`` on the upload threads, in this request's context (its request id on log lines): a
+    plain executor hop, lighter than anyio's `run_in_threadpool` (no capacity limiter, no cancel scope)."""
+    return await asyncio.get_running_loop().run_in_executor(_blob_threads, contextvars.copy_context().run,
+                                                            fn, *args)
 
 
 def _check_and_write_blob(settings: Settings, data: bytes, sha: str, info: imagecheck.ImageInfo) -> StoredBlob:
@@ -198,9 +211,10 @@ async def _read_upload(request: Request, media_type: str, metadata_header: str |
                          f"`{IDEMPOTENCY_HEADER}` header makes a retry return the first answer, 409 while the "
                          "first is still in flight (a key whose server died is freed within "
                          "`idempotency_lease_s`); 507 when the server's disk is full.")
-async def upload_image(request: Request, principal: ClientAuth, scene: UploadScene, settings: SettingsDep,
-                       db: DatabaseDep, idempotency_key: IdempotencyKeyHeader = None,
-                       metadata_header: MetadataHeader = None):
+async def upload_image(request: Request, principal: ClientAuth, scene: UploadScene,
+                       idempotency_key: IdempotencyKeyHeader = None, metadata_header: MetadataHeader = None):
+    # settings and database straight from the app state: each dependency node costs CPU on every upload
+    settings, db = request.app.state.settings, request.app.state.db
     media_type = _media_type(request.headers.get("content-type"))
     if media_type not in (*RAW_TYPES, "multipart/form-data"):
         raise ApiError(415, "unsupported_media_type",
@@ -234,7 +248,7 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
         except imagecheck.InvalidImage as e:
             raise ApiError(422, e.error, str(e)) from e
         idem = IdempotentRequest(principal, idempotency_key, fingerprint, writer.owner) if reserved else None
-        blob = await run_in_threadpool(_check_and_write_blob, settings, data, sha, info)
+        blob = await _in_thread(_check_and_write_blob, settings, data, sha, info)
         answer = await _write(writer, lambda s: _store(scene, blob, meta, idem, s))
         reserved = False  # the key row now holds the answer
         logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, info.content_type,
