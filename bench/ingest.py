@@ -48,6 +48,7 @@ default_conf = {
     "seconds": 10.0,  # load duration per server
     "width": 320,  # JPEG size (what a client uploads: its camera frame, downscaled)
     "height": 240,
+    "workers": 1,  # server processes of both servers (uvicorn workers sharing the port)
 }
 
 
@@ -177,30 +178,39 @@ def prepare_data_dir(data_dir: Path) -> None:
     db.dispose()
 
 
-def start(kind: str, data_dir: Path, port: int, token: str) -> subprocess.Popen:
+def start(kind: str, data_dir: Path, port: int, token: str, workers: int = 1) -> subprocess.Popen:
     from condo.commands.server import server_options
     from condo.demo.services import service_env
 
     env = service_env(data_dir, token, "bench-admin-" + secrets.token_urlsafe(8), {"auto_rounds": "false"})
     if kind == "real":
-        args = ["-m", "condo.cli", "serve", "--port", str(port), "--log-level", "warning"]
+        args = ["-m", "condo.cli", "serve", "--port", str(port), "--log-level", "warning",
+                "--workers", str(workers)]
         if profile_dir := os.environ.get("CONDO_BENCH_PROFILE"):
             Path(profile_dir).mkdir(parents=True, exist_ok=True)
             args = ["-m", "cProfile", "-o", str(Path(profile_dir) / "real.prof"), *args]
     else:  # the same loop and HTTP parser `condo serve` picks
         opts = server_options()
         args = ["-m", "uvicorn", "bench.ingest:bare_app", "--port", str(port), "--log-level", "warning",
-                "--loop", opts["loop"], "--http", opts["http"]]
+                "--loop", opts["loop"], "--http", opts["http"], "--workers", str(workers)]
     return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdin=subprocess.DEVNULL)
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process, all its threads (Linux ``/proc``; 0.0 elsewhere)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU time of a process and its child processes (uvicorn workers), all their threads
+    (Linux ``/proc``; 0.0 elsewhere)."""
+    def stat(p: str) -> list[str] | None:
+        try:
+            return Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+
+    total = 0.0
+    for p in [str(pid)] + [d.name for d in Path("/proc").iterdir() if d.name.isdigit()]:
+        fields = stat(p)
+        if fields is not None and (p == str(pid) or fields[1] == str(pid)):  # fields[1]: the parent pid
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def run(conf: dict | None = None) -> dict:
@@ -216,7 +226,7 @@ def run(conf: dict | None = None) -> dict:
         prepare_data_dir(data_dir)
         for kind in ("bare", "real"):
             port = free_port()
-            proc = start(kind, data_dir, port, token)
+            proc = start(kind, data_dir, port, token, conf["workers"])
             try:
                 wait_up(f"http://127.0.0.1:{port}", proc)
                 path = f"/v1/scenes/{SCENE}/images"
@@ -239,12 +249,13 @@ def run(conf: dict | None = None) -> dict:
 
 def command(clients: int = typer.Option(default_conf["clients"], help="concurrent clients"),
             seconds: float = typer.Option(default_conf["seconds"], help="load duration per server (s)"),
+            workers: int = typer.Option(default_conf["workers"], help="server processes of both servers"),
             as_json: bool = typer.Option(False, "--json")) -> None:
     """Uploads/s, p50/p99 of the real server vs a bare uvicorn endpoint (same load, same run), and the ratio."""
-    if clients < 1 or seconds <= 0:
-        typer.echo("--clients must be >= 1 and --seconds > 0", err=True)
+    if clients < 1 or seconds <= 0 or workers < 1:
+        typer.echo("--clients and --workers must be >= 1 and --seconds > 0", err=True)
         raise typer.Exit(2)
-    results = run({"clients": clients, "seconds": seconds})
+    results = run({"clients": clients, "seconds": seconds, "workers": workers})
     if as_json:
         typer.echo(json.dumps(results, indent=2))
         return

@@ -39,8 +39,12 @@ def server_options() -> dict[str, str]:
 
 def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
           port: int = typer.Option(8000, help="TCP port"),
+          workers: int = typer.Option(1, help="server processes sharing the port (uvicorn workers); each has "
+                                             "its own group-commit writer, the database orders their writes"),
           log_level: str = typer.Option("info")) -> None:
     """Run the HTTP API (uvicorn). Needs a database at head: run `condo db upgrade` first."""
+    if workers < 1:
+        fail(f"--workers must be at least 1, not {workers}")
     with requires("server"):
         import uvicorn
 
@@ -50,12 +54,29 @@ def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
     settings = server_settings()
     _logging(log_level, settings.log_format)
     try:
-        app = create_app(settings)
+        app = create_app(settings)  # also with several workers: a bad database is refused before they start
     except DatabaseNotAtHead as e:
         fail(str(e))
     # json: uvicorn's own loggers (access lines included) go through our root handler, not its config
     extra = {"log_config": None} if settings.log_format == "json" else {}
-    uvicorn.run(app, host=host, port=port, log_level=log_level.lower(), **server_options(), **extra)
+    if workers == 1:
+        uvicorn.run(app, host=host, port=port, log_level=log_level.lower(), **server_options(), **extra)
+        return
+    os.environ[_WORKER_LOG_LEVEL] = log_level  # read by `worker_app` in each spawned process
+    uvicorn.run(f"{__name__}:worker_app", factory=True, workers=workers, host=host, port=port,
+                log_level=log_level.lower(), **server_options(), **extra)
+
+
+_WORKER_LOG_LEVEL = "CONDO_SERVE_LOG_LEVEL"
+
+
+def worker_app():
+    """The app of one of `condo serve --workers N`'s processes (uvicorn imports this in each)."""
+    from server.api.app import create_app
+
+    settings = server_settings()
+    _logging(os.environ.get(_WORKER_LOG_LEVEL, "info"), settings.log_format)
+    return create_app(settings)
 
 
 def worker(log_level: str = typer.Option("info"),
