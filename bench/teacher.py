@@ -41,14 +41,15 @@ def one_thread() -> None:
                 break
 
 
-def measure(scene_map, frames, intrinsics, width: int, height: int, progress=None) -> list[dict]:
+def measure(scene_map, frames, intrinsics, width: int, height: int, progress=None,
+            gate: dict = OPEN_GATE) -> list[dict]:
     """Localize every frame at width x height with the gate open; one row of evidence and error each."""
     import cv2
 
     from server.teacher import hloc
     from shared.geometry import position_error, rotation_error_deg
 
-    conf = {"gate": OPEN_GATE, "resize_max": max(width, height)}
+    conf = {"gate": gate, "resize_max": max(width, height)}
     rows = []
     for n, frame in enumerate(frames):
         image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
@@ -58,7 +59,7 @@ def measure(scene_map, frames, intrinsics, width: int, height: int, progress=Non
         loc = hloc.query(scene_map, image, intrinsics, conf)
         cpu_ms, wall_ms = 1e3 * (time.process_time() - cpu0), 1e3 * (time.perf_counter() - wall0)
         ev = loc.evidence
-        row = {"scan": frame.scan, "cpu_ms": cpu_ms, "wall_ms": wall_ms, **loc.timings_ms,
+        row = {"scan": frame.scan, "frame": frame.index, "cpu_ms": cpu_ms, "wall_ms": wall_ms, **loc.timings_ms,
                **{k: getattr(ev, k) for k in ev.__dataclass_fields__}, "error_m": None, "error_deg": None}
         if loc.pose is not None:
             row["error_m"] = float(position_error(loc.pose, frame.pose))
@@ -90,13 +91,13 @@ def negative_images(count: int, seed: int = 1000) -> list[np.ndarray]:
     return images
 
 
-def measure_negatives(scene_map, images, intrinsics, progress=None) -> list[dict]:
+def measure_negatives(scene_map, images, intrinsics, progress=None, gate: dict = OPEN_GATE) -> list[dict]:
     """Open-gate evidence for images that must all be rejected: any pose found is wrong."""
     from server.teacher import hloc
 
     rows = []
     for n, image in enumerate(images):
-        loc = hloc.query(scene_map, image, intrinsics, {"gate": OPEN_GATE})
+        loc = hloc.query(scene_map, image, intrinsics, {"gate": gate})
         ev = loc.evidence
         rows.append({**{k: getattr(ev, k) for k in ev.__dataclass_fields__},
                      "error_m": float("inf") if loc.pose is not None else None, "error_deg": float("inf")})
@@ -132,6 +133,13 @@ def command(
     features: str = typer.Option("sift,xfeat", "--features", help="extractors compared (comma-separated); the "
                                  "first one's map is --map and gives the detailed report"),
     as_json: bool = typer.Option(False, "--json"),
+    calibrate: bool = typer.Option(False, "--calibrate", help="instead: fit the gate on all conditions but one, "
+                                   "report on that one, and plot precision/recall per condition (first extractor)"),
+    plot: Path = typer.Option(None, "--plot", help="with --calibrate: the PR figure (default: "
+                              "teacher-gate-pr.png in the cache)"),
+    cache: Path = typer.Option(None, "--cache", help="with --calibrate: where the evidence is cached, one JSON "
+                               "per condition (default: DATA/teacher-calibration/EXTRACTOR-WxH-everyN)"),
+    refresh: bool = typer.Option(False, "--refresh", help="with --calibrate: re-measure, ignoring the cache"),
 ) -> None:
     """ms/query on 1 core and accepted / wrong-accepted rate per condition, plus the gate sweep."""
     from condo.errors import fail
@@ -157,6 +165,8 @@ def command(
     names = [n.strip() for n in features.split(",") if n.strip()]
     if not names:
         fail("--features names no extractor")
+    if calibrate:
+        names = names[:1]
     map_files = {n: (map_file if k == 0 and map_file else data_dir / (
         "teacher-map.npz" if n == "sift" else f"teacher-map-{n}.npz")) for k, n in enumerate(names)}
     for name, path in map_files.items():
@@ -174,6 +184,12 @@ def command(
     if not frames:
         fail(f"{data_dir}: no inference frames of scene {scene!r}")
     wrong_m, wrong_deg = 0.005 * dataset.scene_extent_m[scene], 2.0
+    if calibrate:
+        from bench.teacher_calibrate import command as calibrate_command
+
+        cache = cache or data_dir / "teacher-calibration" / f"{names[0]}-{width}x{height}-every{every}"
+        return calibrate_command(scene_map, map_file, scans, dataset.intrinsics, every, width, height, negatives,
+                                 cache, wrong_m, wrong_deg, plot, refresh, as_json)
     with progress_bar(f"hloc teacher ({names[0]})", len(frames)) as update:
         rows = measure(scene_map, frames, dataset.intrinsics, width, height, update)
 

@@ -87,3 +87,64 @@ def judge(evidence: Evidence, conf: dict | None = None) -> str | None:
     if limit is not None and evidence.candidate_spread_m is not None and evidence.candidate_spread_m > limit:
         return "candidates_disagree"
     return None
+
+
+# Calibration (issue 15): thresholds fitted on some conditions, reported on others (bench/teacher_calibrate.py).
+# Each fitted threshold's values, loosest first; None: the check is off. The other checks keep their defaults.
+default_grid = {
+    "min_inliers": (10, 12, 15, 20, 25, 30, 40, 60),
+    "min_inlier_ratio": (0.0, 0.1, 0.2, 0.3, 0.4, 0.5),
+    "max_position_std_m": (None, 0.5, 0.3, 0.2, 0.15, 0.1, 0.07, 0.05, 0.03, 0.02),
+    "max_reprojection_px": (None, 3.0, 2.5, 2.0, 1.5, 1.0),
+    "max_candidate_spread_m": (None, 2.0, 1.0, 0.5, 0.3, 0.2, 0.1),
+}
+OPEN = {"min_inliers": 0, "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_reprojection_px": None,
+        "max_candidate_spread_m": None}
+
+
+@dataclass
+class Sample:
+    """One localization for calibration: its condition, the gate's evidence, and whether its pose is wrong
+    (None: no pose was found, so no gate can accept it)."""
+
+    condition: str
+    evidence: Evidence
+    wrong: bool | None
+
+
+def fit(samples: list[Sample], max_wrong_rate: float = 0.01, grid: dict | None = None,
+        base: dict | None = None) -> dict:
+    """The gate (``base`` with the ``grid`` thresholds chosen) that accepts the most, averaged over the
+    conditions of ``samples`` (each condition weighs the same), while wrong-accepted stays <= ``max_wrong_rate``
+    of the accepted in *every* condition (a condition of negatives, all wrong, may then accept none).
+
+    Exhaustive over the grid; ties go to the loosest thresholds (grid order), so the result is deterministic.
+    When no gate meets the bound, the one with the fewest wrong labels over the bound wins (``feasible`` False).
+    Returns ``{"conf": thresholds, "feasible": bool, "accepted_rate": mean over conditions}``."""
+    from itertools import product
+
+    grid = {**default_grid, **(grid or {})}
+    base = {**default_conf, **(base or {})}
+    names = list(grid)
+    conditions = sorted({s.condition for s in samples})
+    cond_of = np.array([conditions.index(s.condition) for s in samples], dtype=np.int64)
+    has_pose = np.array([s.wrong is not None for s in samples], bool)
+    wrong = np.array([bool(s.wrong) for s in samples], bool)
+    # The gate is an AND of independent checks: what each fitted value passes, and what the rest pass.
+    rest = np.array([judge(s.evidence, {**base, **OPEN}) is None for s in samples], bool) & has_pose
+    passes = {n: [np.array([judge(s.evidence, {**base, **OPEN, n: v}) is None for s in samples], bool)
+                  for v in grid[n]] for n in names}
+    sizes = np.bincount(cond_of, minlength=len(conditions)).astype(float)
+    best, best_key = None, None
+    for choice in product(*(range(len(grid[n])) for n in names)):
+        accept = rest.copy()
+        for n, k in zip(names, choice, strict=True):
+            accept &= passes[n][k]
+        acc = np.bincount(cond_of, weights=accept, minlength=len(conditions))
+        bad = np.bincount(cond_of, weights=accept & wrong, minlength=len(conditions))
+        excess = float(np.maximum(bad - max_wrong_rate * acc, 0.0).sum())
+        key = (-excess, float(np.mean(acc / sizes)))
+        if best_key is None or key > best_key:
+            best, best_key = choice, key
+    conf = {n: grid[n][k] for n, k in zip(names, best, strict=True)}
+    return {"conf": conf, "feasible": best_key[0] == 0.0, "accepted_rate": best_key[1]}
