@@ -1,0 +1,99 @@
+"""`condo bench teacher --calibrate` on the smoke preset (issue 15): every inference condition is held out once,
+its evidence is cached per condition and reused, the PR curves are well formed, and the results repeat; and
+a night frame of smoke is labelled by the default SIFT teacher, right, and rejected by no check."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from test_hloc import read
+from typer.testing import CliRunner
+
+from condo.cli import app
+from server.teacher import label_quality, load_teacher
+from shared.geometry import position_error, rotation_error_deg
+
+EVERY = 8
+
+
+def calibrate(smoke_dir, smoke_map, cache, *extra):
+    result = CliRunner().invoke(app, ["bench", "teacher", "--data", str(smoke_dir), "--map", str(smoke_map),
+                                      "--features", "sift", "--every", str(EVERY), "--negatives", "1",
+                                      "--calibrate", "--cache", str(cache), "--json", *extra])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+@pytest.fixture(scope="module")
+def report(smoke_dir, smoke_map, tmp_path_factory):
+    return calibrate(smoke_dir, smoke_map, tmp_path_factory.mktemp("calibration"))
+
+
+def test_every_inference_condition_is_held_out_once(report, smoke):
+    scans = smoke.by_role("inference")
+    conditions = [f"{s.name}: {s.description}" for s in scans]
+    assert list(report["leave_one_condition_out"]) == conditions
+    for scan, condition in zip(scans, conditions, strict=True):
+        entry = report["leave_one_condition_out"][condition]
+        assert set(entry["fitted"]) == set(label_quality.default_grid)
+        assert entry["held_out"]["n"] == len(scan.frames[::EVERY])
+        assert 0 <= entry["held_out"]["wrong"] <= entry["held_out"]["accepted"] <= entry["held_out"]["n"]
+        assert entry["negatives"]["n"] == 3 and entry["negatives"]["accepted"] == 0
+    assert set(report["fitted_on_all"]["outcome"]) == {*conditions, "negatives"}
+
+
+def test_pr_curves_are_well_formed_per_condition_and_score(report):
+    for by_score in report["pr"].values():
+        assert list(by_score) == ["inliers", "inlier_ratio", "-position_std_m", "-reprojection_px",
+                                  "-candidate_spread_m"]
+        for curve in by_score.values():
+            n = len(curve["thresholds"])
+            assert len(curve["precision"]) == len(curve["recall"]) == n
+            assert curve["thresholds"] == sorted(curve["thresholds"], reverse=True)  # loosest last
+            assert curve["recall"] == sorted(curve["recall"])
+            assert all(0.0 <= v <= 1.0 for v in curve["precision"] + curve["recall"])
+            if curve["right"]:
+                assert curve["recall"][-1] == 1.0 and 0.0 < curve["average_precision"] <= 1.0
+
+
+def test_the_figure_is_written_and_the_evidence_cached_per_condition(report, smoke):
+    cache = report["cache"]
+    from pathlib import Path
+
+    names = sorted(p.name for p in Path(cache).glob("*.json"))
+    assert names == sorted([f"{s.name}.json" for s in smoke.by_role("inference")] + ["negatives-1.json"])
+    assert Path(report["plot"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_second_run_reads_the_cache_and_a_refresh_repeats_the_evidence(report, smoke_dir, smoke_map):
+    from pathlib import Path
+
+    cache = Path(report["cache"])
+    before = {p.name: (p.stat().st_mtime_ns, json.loads(p.read_text())) for p in cache.glob("*.json")}
+    again = calibrate(smoke_dir, smoke_map, cache)
+    assert again == report
+    assert {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")} == {k: v[0] for k, v in before.items()}
+    refreshed = calibrate(smoke_dir, smoke_map, cache, "--refresh")
+    timing = {"cpu_ms", "wall_ms", "features", "retrieval", "matching", "pnp", "agreement"}
+    for name, (_, old) in before.items():
+        new = json.loads((cache / name).read_text())
+        assert new["header"] == old["header"]
+        assert [{k: v for k, v in r.items() if k not in timing} for r in new["rows"]] == \
+               [{k: v for k, v in r.items() if k not in timing} for r in old["rows"]]
+    assert refreshed["leave_one_condition_out"] == report["leave_one_condition_out"]
+
+
+def test_a_night_frame_is_labelled_right_by_the_default_teacher_and_rejected_by_no_check(smoke_map, smoke):
+    night = next(s for s in smoke.by_role("inference") if s.conditions["time"] == "night")
+    teacher = load_teacher("hloc", map_path=smoke_map)
+    wrong_m = 0.005 * smoke.scene_extent_m[night.scene]
+    right = []
+    for frame in night.frames[::3]:
+        result = teacher.label(read(frame), smoke.intrinsics, frame)
+        if result.accepted:
+            assert result.reason is None
+            error_m, error_deg = position_error(result.pose, frame.pose), rotation_error_deg(result.pose, frame.pose)
+            if error_m <= wrong_m and error_deg <= 2.0:
+                right.append(frame.index)
+    assert right, "no night frame of smoke is labelled right by the default teacher"
