@@ -108,14 +108,19 @@ def outcome(group: list[Sample], conf: dict) -> dict:
 
 def leave_one_out(by_condition: dict[str, list[Sample]], negatives: list[Sample],
                   max_wrong_rate: float = 0.01, grid: dict | None = None) -> dict:
-    """For each condition: the gate fitted on all the others (plus the negatives) and its outcome there."""
+    """For each condition: the gate fitted on all the others (plus the negatives) and its outcome there; beside
+    it the gate fitted on that condition itself (plus the negatives), the most its evidence can separate."""
     report = {}
     for held_out, group in by_condition.items():
         fit_set = [s for c, g in by_condition.items() if c != held_out for s in g] + negatives
         fitted = label_quality.fit(fit_set, max_wrong_rate, grid)
         conf = {**label_quality.default_conf, **fitted["conf"]}
+        alone = label_quality.fit(group + negatives, max_wrong_rate, grid)  # in-sample: the best C allows
         report[held_out] = {"fitted": fitted["conf"], "feasible_on_fit_set": fitted["feasible"],
-                            "held_out": outcome(group, conf), "negatives": outcome(negatives, conf)}
+                            "held_out": outcome(group, conf), "negatives": outcome(negatives, conf),
+                            "fitted_on_itself": {"conf": alone["conf"], "feasible": alone["feasible"],
+                                                 "outcome": outcome(group, {**label_quality.default_conf,
+                                                                            **alone["conf"]})}}
     return report
 
 
@@ -147,15 +152,18 @@ def plot_pr(curves: dict[str, dict[str, dict]], path: Path, title: str) -> Path:
 
     scores = list(next(iter(curves.values())))
     fig, axes = plt.subplots(1, len(scores), figsize=(3.4 * len(scores), 3.6), squeeze=False, sharey=True)
+    lowest = 1.0
     for ax, score in zip(axes[0], scores, strict=True):
         for condition, by_score in curves.items():
             c = by_score[score]
             if c["recall"]:
+                lowest = min(lowest, min(c["precision"]))
                 ax.step(c["recall"], c["precision"], where="post", label=condition.split(": ", 1)[-1][:28])
         ax.set_title(score, fontsize=9)
         ax.set_xlabel("recall (right poses kept)")
         ax.set_xlim(0, 1.02)
         ax.grid(True, alpha=0.3)
+    axes[0][0].set_ylim(max(0.0, lowest - 0.05), 1.01)
     axes[0][0].set_ylabel("precision (1 - wrong-accepted)")
     axes[0][0].legend(fontsize=6, loc="lower left")
     fig.suptitle(title, fontsize=10)
@@ -184,6 +192,15 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
                           | {"negatives": outcome(negatives, fitted_all)}},
         "pr": curves,
     }
+
+
+SHORT = {"min_inliers": "inliers>=", "min_inlier_ratio": "ratio>=", "max_position_std_m": "std<=",
+         "max_reprojection_px": "reproj<=", "max_candidate_spread_m": "spread<="}
+
+
+def short(conf: dict) -> str:
+    """Thresholds in a table cell: only those that are on."""
+    return " ".join(f"{SHORT[k]}{v:g}" for k, v in conf.items() if v)
 
 
 def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int, height: int, negatives: int,
@@ -216,15 +233,16 @@ def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int
 
     t = Table(title=f"leave one condition out (fit: wrong-accepted <= {100 * report['max_wrong_rate']:g} % in every "
                     f"other condition and the negatives; wrong: > {wrong_m:.3f} m or > {wrong_deg:g}°)")
-    for col in ("held-out condition", "default gate", "fitted thresholds", "held-out: accepted / wrong",
-                "negatives"):
+    for col in ("held-out condition", "default gate", "fitted on the others", "held out: accepted / wrong",
+                "negatives", "fitted on itself: accepted / wrong"):
         t.add_column(col)
     for c, r in report["leave_one_condition_out"].items():
-        d, h = report["default_gate"][c], r["held_out"]
+        d, h, a = report["default_gate"][c], r["held_out"], r["fitted_on_itself"]["outcome"]
         t.add_row(c, f"{100 * d['accepted_rate']:.1f} % / {d['wrong']}",
-                  ", ".join(f"{k}={v}" for k, v in r["fitted"].items()) + ("" if r["feasible_on_fit_set"] else " (!)"),
+                  short(r["fitted"]) + ("" if r["feasible_on_fit_set"] else " (infeasible)"),
                   f"{100 * h['accepted_rate']:.1f} % / {h['wrong']} ({100 * h['wrong_accepted_rate']:.1f} %)",
-                  f"{r['negatives']['accepted']} / {r['negatives']['n']}")
+                  f"{r['negatives']['accepted']} / {r['negatives']['n']}",
+                  f"{100 * a['accepted_rate']:.1f} % / {a['wrong']} ({short(r['fitted_on_itself']['conf'])})")
     console.print(t)
     fitted = report["fitted_on_all"]
     console.print(f"fitted on all conditions: {fitted['conf']}" + ("" if fitted["feasible"] else " (infeasible)"))
