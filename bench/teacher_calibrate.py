@@ -126,7 +126,8 @@ def leave_one_out(by_condition: dict[str, list[Sample]], negatives: list[Sample]
 
 def pr_curve(group: list[Sample], score) -> dict:
     """Precision (right / accepted) against recall (right accepted / right poses found) as the threshold on
-    ``score`` sweeps over its observed values, loosest last; average precision summarises the curve."""
+    ``score`` sweeps over its observed values, loosest last; average precision summarises the curve, and the
+    recall at precision >= 0.99 is what one threshold on that score keeps within the 1 % wrong bound."""
     found = [(score(s.evidence), not s.wrong) for s in group if s.wrong is not None]
     found = [(v, right) for v, right in found if v is not None]
     total_right = sum(right for _, right in found)
@@ -139,8 +140,10 @@ def pr_curve(group: list[Sample], score) -> dict:
     ap, last = 0.0, 0.0
     for p, r in zip(precision, recall, strict=True):
         ap, last = ap + p * (r - last), r
+    at_99 = max((r for p, r in zip(precision, recall, strict=True) if p >= 0.99), default=0.0)
     return {"thresholds": thresholds, "precision": precision, "recall": recall,
-            "average_precision": ap if total_right else None, "right": total_right, "wrong": len(found) - total_right}
+            "average_precision": ap if total_right else None, "recall_at_precision_0.99": at_99,
+            "right": total_right, "wrong": len(found) - total_right}
 
 
 def plot_pr(curves: dict[str, dict[str, dict]], path: Path, title: str) -> Path:
@@ -246,12 +249,14 @@ def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int
     console.print(t)
     fitted = report["fitted_on_all"]
     console.print(f"fitted on all conditions: {fitted['conf']}" + ("" if fitted["feasible"] else " (infeasible)"))
-    t = Table(title="average precision of one score swept alone (recall: right poses kept)")
+    t = Table(title="one score swept alone: average precision / recall at precision >= 0.99 (recall: right "
+                    "poses kept)")
     t.add_column("condition")
     for name in SCORES:
         t.add_column(name, justify="right")
     for c, by_score in report["pr"].items():
-        t.add_row(c, *("-" if v["average_precision"] is None else f"{v['average_precision']:.3f}"
+        t.add_row(c, *("-" if v["average_precision"] is None else
+                       f"{v['average_precision']:.3f} / {v['recall_at_precision_0.99']:.2f}"
                        for v in by_score.values()))
     console.print(t)
     console.print(f"figure: {plot}; evidence cached in {cache_dir}")
