@@ -47,8 +47,11 @@ def _json_safe(value):
 def cached_rows(path: Path, header: dict, measure, refresh: bool = False) -> list[dict]:
     """Rows from ``path`` when its header equals ``header``, else ``measure()`` written there (atomically)."""
     if not refresh and path.is_file():
-        stored = json.loads(path.read_text())
-        if stored.get("header") == header:
+        try:
+            stored = json.loads(path.read_text())
+        except ValueError:  # a torn or foreign file: measure again
+            stored = {}
+        if isinstance(stored, dict) and stored.get("header") == header:
             return stored["rows"]
     rows = [{**{k: _json_safe(v) for k, v in r.items()}, "found": r["error_m"] is not None} for r in measure()]
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -40,6 +40,8 @@ def test_every_inference_condition_is_held_out_once(report, smoke):
         assert entry["held_out"]["n"] == len(scan.frames[::EVERY])
         assert 0 <= entry["held_out"]["wrong"] <= entry["held_out"]["accepted"] <= entry["held_out"]["n"]
         assert entry["negatives"]["n"] == 3 and entry["negatives"]["accepted"] == 0
+        itself = entry["fitted_on_itself"]
+        assert itself["outcome"]["n"] == entry["held_out"]["n"] and set(itself["conf"]) == set(entry["fitted"])
     assert set(report["fitted_on_all"]["outcome"]) == {*conditions, "negatives"}
 
 
