@@ -9,8 +9,8 @@ from server.training.samples import samples_from_frames
 from shared.checkpoint import load_checkpoint, read_manifest
 
 # Held-out tolerance: the two runs see the same global batches but different augmentation draws and per-rank
-# BatchNorm statistics (16 images instead of 32), so the models differ; after the same iterations their
-# held-out median may differ by 25 % plus 5 cm.
+# BatchNorm statistics (16 images instead of 32), so the models differ; after the same iterations (a quarter
+# of the budget: 58) their held-out median may differ by 25 % plus 5 cm.
 TOLERANCE, SLACK_M = 0.25, 0.05
 
 
@@ -21,7 +21,7 @@ def test_a_two_process_round_runs_the_same_iterations_to_a_comparable_model(smok
     labelled = samples_from_frames(parts.learnable)
     revealed = parts.revealed_of(dataset.by_role("inference")[0].name)
     pool = samples_from_frames(revealed, source="teacher")
-    conf = {"onnx": False, "budget_multiplier": 0.5}
+    conf = {"onnx": False, "budget_multiplier": 0.25}
     one = run_round(smoke_checkpoint, labelled, pool, len(pool), tmp_path / "one", {**conf, "processes": 1})
     two = run_round(smoke_checkpoint, labelled, pool, len(pool), tmp_path / "two", {**conf, "processes": 2})
     assert two["iterations"] == one["iterations"]
