@@ -53,7 +53,8 @@ def test_a_round_with_ground_truth_labels_lowers_the_error_on_the_revealed_scan(
     pool = samples_from_frames(revealed, source="teacher")
     model, manifest = load_checkpoint(smoke_checkpoint)
     before = evaluate_model(model, revealed, manifest["preprocess"])
-    run_round(smoke_checkpoint, labelled, pool, num_new=len(pool), out_dir=tmp_path / "v2", conf={"onnx": False})
+    run_round(smoke_checkpoint, labelled, pool, num_new=len(pool), out_dir=tmp_path / "v2",
+              conf={"onnx": False, "budget_multiplier": 0.5})  # half the budget already shows it
     model2, _ = load_checkpoint(tmp_path / "v2")
     after = evaluate_model(model2, revealed, manifest["preprocess"])
     assert after["median_m"] < 0.8 * before["median_m"], (before, after)
