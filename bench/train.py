@@ -2,14 +2,19 @@
 
 One iteration = data (cached uint8 images -> colour jitter -> normalise -> batch) + forward + loss +
 backward + AdamW step, at the default input (160x120) and batch (32), both architectures, 1 and 2
-threads. The reference is the plain eager loop the trainer used before (`step="reference"`: numpy
-per-image jitter and normalisation, AdamW's default loop) on the same images, measured in the same run,
-interleaved block by block with the product's step so that load from other work hits both alike. The
-figure that counts is the ratio (reference ms / product ms). FLOPs of one step come from
-``torch.utils.flop_counter.FlopCounterMode``.
+threads. The two sides:
 
-``--processes K`` adds a data-parallel measurement (`server.training.distributed`): the same global
-batch split over K gloo ranks on loopback against one process, wall time per iteration.
+* **reference**: what training was before issue #16, the ``small`` backbone (MobileNetV3-small-like) with
+  the plain eager step (``step="reference"``: numpy per-image jitter and normalisation, AdamW's default loop);
+* **product**: the trainer's defaults, the default backbone (``resnet-tiny``; ``--backbone`` to time
+  another) with ``step="fast"``.
+
+Both run on the same images in the same run, interleaved block by block so that load from other work hits
+both alike. The figure that counts is the ratio (reference ms / product ms). FLOPs of one step (each side)
+come from ``torch.utils.flop_counter.FlopCounterMode``.
+
+``--processes K`` adds a data-parallel measurement (`server.training.distributed`): the product's step with
+the same global batch split over K gloo ranks on loopback against one process, wall time per iteration.
 """
 
 from __future__ import annotations
@@ -21,6 +26,10 @@ from pathlib import Path
 
 import numpy as np
 import typer
+
+from condo.errors import fail
+
+REFERENCE = {"backbone": "small", "step": "reference"}  # the training step before issue #16
 
 
 def _samples(tmp: Path, n: int = 64):
@@ -40,7 +49,7 @@ def _samples(tmp: Path, n: int = 64):
     return out
 
 
-def _trainer(arch: str, step: str, samples, compile_: bool = False):
+def _trainer(arch: str, backbone: str, step: str, samples, compile_: bool = False):
     import torch
 
     from server.training.train import default_conf, position_normalization
@@ -48,7 +57,7 @@ def _trainer(arch: str, step: str, samples, compile_: bool = False):
     from shared.models.apr import build_model
 
     torch.manual_seed(0)
-    model = build_model(arch, backbone="small", scenes=["scene"], pretrained=False)
+    model = build_model(arch, backbone=backbone, scenes=["scene"], pretrained=False)
     model.set_position_normalization("scene", *position_normalization(samples, "scene"))
     model = model.to(memory_format=torch.channels_last)
     conf = {**default_conf, "step": step, "compile": compile_}
@@ -72,13 +81,16 @@ def step_flops(trainer, batch) -> int:
     return int(counter.get_total_flops())
 
 
-def measure(arch: str, threads: int, batch: int, blocks: int, per_block: int, samples, compile_: bool) -> dict:
+def measure(arch: str, backbone: str, threads: int, batch: int, blocks: int, per_block: int, samples,
+            compile_: bool) -> dict:
+    """-> {"reference": {ms, images_s, gflop_per_step}, "fast": {...}, "speedup"}, medians of interleaved blocks."""
     import torch
 
     from server.training.trainer import set_threads
 
     set_threads(threads)
-    trainers = {"reference": _trainer(arch, "reference", samples), "fast": _trainer(arch, "fast", samples, compile_)}
+    trainers = {"reference": _trainer(arch, REFERENCE["backbone"], REFERENCE["step"], samples),
+                "fast": _trainer(arch, backbone, "fast", samples, compile_)}
     data = _batches(samples, batch)
     for t in trainers.values():  # warm-up (and compilation, when asked)
         for _ in range(3):
@@ -91,18 +103,20 @@ def measure(arch: str, threads: int, batch: int, blocks: int, per_block: int, sa
                 t0 = time.perf_counter()
                 t.step(b, 1e-4)
                 ms[name].append((time.perf_counter() - t0) * 1000)
-    out = {name: {"ms": float(np.median(v)), "images_s": batch * 1000 / float(np.median(v))} for name, v in ms.items()}
+    out: dict = {name: {"ms": float(np.median(v)), "images_s": batch * 1000 / float(np.median(v)),
+                        "gflop_per_step": step_flops(trainers[name], next(data)) / 1e9} for name, v in ms.items()}
+    out["reference"].update(REFERENCE)
+    out["fast"].update(backbone=backbone, step="fast")
     out["speedup"] = out["reference"]["ms"] / out["fast"]["ms"]
-    out["gflop_per_step"] = step_flops(trainers["fast"], next(data)) / 1e9
     torch.set_num_threads(1)
     return out
 
 
-def _ddp_iterations(arch: str, samples, batch: int, iterations: int, out: str) -> None:
+def _ddp_iterations(arch: str, backbone: str, samples, batch: int, iterations: int, out: str) -> None:
     from server.training import distributed
 
     rank, world = distributed.rank_and_world()
-    trainer = _trainer(arch, "fast", samples)
+    trainer = _trainer(arch, backbone, "fast", samples)
     distributed.wrap(trainer)
     data = _batches(samples, batch)
     for _ in range(3):
@@ -118,15 +132,16 @@ def _ddp_iterations(arch: str, samples, batch: int, iterations: int, out: str) -
         Path(out).write_text(json.dumps({"ms": (time.perf_counter() - t0) * 1000 / iterations}))
 
 
-def measure_processes(arch: str, processes: int, batch: int, iterations: int, samples, tmp: Path) -> dict:
+def measure_processes(arch: str, backbone: str, processes: int, batch: int, iterations: int, samples,
+                      tmp: Path) -> dict:
     from server.training import distributed
     from server.training.trainer import set_threads
 
     set_threads(1)
     one = tmp / "one.json"
-    _ddp_iterations(arch, samples, batch, iterations, str(one))
+    _ddp_iterations(arch, backbone, samples, batch, iterations, str(one))
     many = tmp / "many.json"
-    distributed.spawn(_ddp_iterations, (arch, samples, batch, iterations, str(many)), {}, processes)
+    distributed.spawn(_ddp_iterations, (arch, backbone, samples, batch, iterations, str(many)), {}, processes)
     a, b = json.loads(one.read_text())["ms"], json.loads(many.read_text())["ms"]
     return {"1 process ms": a, f"{processes} processes ms": b, "speedup": a / b}
 
@@ -137,33 +152,54 @@ def command(
     batch: int = typer.Option(32, help="global batch"),
     blocks: int = typer.Option(4, help="interleaved blocks per configuration"),
     per_block: int = typer.Option(5, help="timed iterations per block"),
+    backbone: str = typer.Option(None, help="the product's backbone (default: the trainer's default)"),
     processes: int = typer.Option(0, help="also time a K-process data-parallel step against 1 process (0: skip)"),
     compile_: bool = typer.Option(False, "--compile", help="torch.compile the product's step"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """ms per training iteration and images/s: the product's step next to the reference eager loop."""
+    from server.training.train import default_conf
+    from shared.models.apr import ARCHS
+    from shared.models.backbones import BACKBONES
+
+    backbone = backbone or default_conf["backbone"]
+    if backbone not in BACKBONES:
+        fail(f"--backbone {backbone!r}: unknown backbone; choose one of {', '.join(BACKBONES)}")
+    arch_list = archs.split(",")
+    for arch in arch_list:
+        if arch not in ARCHS:
+            fail(f"--archs {archs!r}: unknown arch {arch!r}; choose from {', '.join(ARCHS)}")
+    try:
+        thread_list = [int(x) for x in threads.split(",")]
+    except ValueError:
+        fail(f"--threads {threads!r}: expected integers separated by commas, e.g. 1,2")
+    if min(thread_list) < 1 or batch < 1 or blocks < 1 or per_block < 1:
+        fail("--threads, --batch, --blocks and --per-block must be at least 1")
     results: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         samples = _samples(Path(tmp))
-        for arch in archs.split(","):
-            for n in (int(x) for x in threads.split(",")):
-                results[f"{arch}/small {n} thread(s)"] = measure(arch, n, batch, blocks, per_block, samples, compile_)
+        for arch in arch_list:
+            for n in thread_list:
+                results[f"{arch} {n} thread(s)"] = measure(arch, backbone, n, batch, blocks, per_block, samples,
+                                                           compile_)
             if processes > 1:
-                results[f"{arch}/small data-parallel"] = measure_processes(arch, processes, batch, blocks * per_block,
-                                                                           samples, Path(tmp))
+                results[f"{arch}/{backbone} data-parallel"] = measure_processes(
+                    arch, backbone, processes, batch, blocks * per_block, samples, Path(tmp))
     if as_json:
         typer.echo(json.dumps(results, indent=2))
         return
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"training step, batch {batch}, 160x120 (medians; reference measured interleaved)")
-    for col in ("configuration", "reference ms", "product ms", "product img/s", "speed-up", "GFLOP/step"):
+    table = Table(title=f"training step, batch {batch}, 160x120 (medians; interleaved): reference = small + "
+                        f"reference step, product = {backbone} + fast step")
+    for col in ("configuration", "reference ms", "product ms", "product img/s", "speed-up", "GFLOP/step ref / prod"):
         table.add_column(col)
     for name, r in results.items():
         if "reference" in r:
-            table.add_row(name, f"{r['reference']['ms']:.0f}", f"{r['fast']['ms']:.0f}", f"{r['fast']['images_s']:.0f}",
-                          f"{r['speedup']:.2f}x", f"{r['gflop_per_step']:.2f}")
+            ref, fast = r["reference"], r["fast"]
+            table.add_row(name, f"{ref['ms']:.0f}", f"{fast['ms']:.0f}", f"{fast['images_s']:.0f}",
+                          f"{r['speedup']:.2f}x", f"{ref['gflop_per_step']:.1f} / {fast['gflop_per_step']:.1f}")
         else:
             ms = [v for k, v in r.items() if k.endswith("ms")]
             table.add_row(name, f"{ms[0]:.0f} (1 proc)", f"{ms[1]:.0f} (K procs)", "", f"{r['speedup']:.2f}x", "")
