@@ -6,8 +6,8 @@ threads. The two sides:
 
 * **reference**: what training was before issue #16, the ``small`` backbone (MobileNetV3-small-like) with
   the plain eager step (``step="reference"``: numpy per-image jitter and normalisation, AdamW's default loop);
-* **product**: the trainer's defaults, the default backbone (``resnet-tiny``; ``--backbone`` to time
-  another) with ``step="fast"``.
+* **product**: the ``resnet-tiny`` backbone (dense 3x3 convolutions; ``--backbone`` to time another) with
+  the trainer's default ``step="fast"``.
 
 Both run on the same images in the same run, interleaved block by block so that load from other work hits
 both alike. The figure that counts is the ratio (reference ms / product ms). FLOPs of one step (each side)
@@ -30,6 +30,7 @@ import typer
 from condo.errors import fail
 
 REFERENCE = {"backbone": "small", "step": "reference"}  # the training step before issue #16
+PRODUCT_BACKBONE = "resnet-tiny"  # issue #16's CPU-friendly backbone, timed with the fast step
 
 
 def _samples(tmp: Path, n: int = 64):
@@ -152,17 +153,15 @@ def command(
     batch: int = typer.Option(32, help="global batch"),
     blocks: int = typer.Option(4, help="interleaved blocks per configuration"),
     per_block: int = typer.Option(5, help="timed iterations per block"),
-    backbone: str = typer.Option(None, help="the product's backbone (default: the trainer's default)"),
+    backbone: str = typer.Option(PRODUCT_BACKBONE, help="the product's backbone"),
     processes: int = typer.Option(0, help="also time a K-process data-parallel step against 1 process (0: skip)"),
     compile_: bool = typer.Option(False, "--compile", help="torch.compile the product's step"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """ms per training iteration and images/s: the product's step next to the reference eager loop."""
-    from server.training.train import default_conf
     from shared.models.apr import ARCHS
     from shared.models.backbones import BACKBONES
 
-    backbone = backbone or default_conf["backbone"]
     if backbone not in BACKBONES:
         fail(f"--backbone {backbone!r}: unknown backbone; choose one of {', '.join(BACKBONES)}")
     arch_list = archs.split(",")

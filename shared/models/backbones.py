@@ -235,6 +235,8 @@ class ResNetTiny(nn.Module):
         "widths": (16, 32, 64, 96, 192),  # output channels of the five stride-2 3x3 conv + BN + ReLU stages
         "blocks": (0, 0, 0, 1, 1),        # basic residual blocks after each stage's downsampling conv
         "out_channels": 384,              # the final 1x1 conv + BN + ReLU (what heads see)
+        "normalize_input": False,         # per-image, per-channel mean/std normalisation of the input first
+                                          # (instance norm without weights): invariant to global gain/offset
     }  # a checkpoint records only the backbone's name: change these only under a new name in BACKBONES
 
     def __init__(self, conf: dict | None = None, **kwargs):
@@ -254,10 +256,19 @@ class ResNetTiny(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [B, 3, H, W] normalised RGB -> [B, out_channels, ceil(H/32), ceil(W/32)] (384 x 4 x 5 at 160x120)."""
+        if self.conf["normalize_input"]:
+            x = F.instance_norm(x)
         return self.features(x)
 
 
-BACKBONES = {"lite0": EfficientNetLite0, "small": MobileNetSmall, "resnet-tiny": ResNetTiny}
+class ResNetTinyNormalized(ResNetTiny):
+    """``resnet-tiny`` with each image's channels normalised to zero mean, unit variance first."""
+
+    default_conf = {**ResNetTiny.default_conf, "normalize_input": True}
+
+
+BACKBONES = {"lite0": EfficientNetLite0, "small": MobileNetSmall, "resnet-tiny": ResNetTiny,
+             "resnet-tiny-in": ResNetTinyNormalized}
 
 
 def build_backbone(name: str, pretrained: bool) -> nn.Module:
