@@ -1,5 +1,5 @@
-"""Backbones: the common shape contract, the ONNX graph a client runs, and checkpoints of every backbone
-loading after the default changed."""
+"""Backbones: the common shape contract, the ONNX graph a client runs, and a checkpoint loading with the
+backbone its manifest names."""
 
 import numpy as np
 import onnxruntime as ort
@@ -51,13 +51,14 @@ def test_resnet_tiny_exports_an_onnx_graph_that_matches_torch(tmp_path, arch, ba
     np.testing.assert_allclose(np.abs(q_onnx), np.abs(torch.nn.functional.normalize(q, dim=-1).numpy()), atol=1e-4)
 
 
-def test_a_small_checkpoint_still_loads_as_small_after_the_default_changed(tmp_path):
+@pytest.mark.parametrize("backbone", ["small", "resnet-tiny"])
+def test_a_checkpoint_loads_with_the_backbone_its_manifest_names(tmp_path, backbone):
     torch.manual_seed(0)
-    model = build_model("posenet", backbone="small", scenes=["scene"], pretrained=False).eval()
+    model = build_model("posenet", backbone=backbone, scenes=["scene"], pretrained=False).eval()
     save_checkpoint(model, tmp_path, preprocess, onnx=False)
-    assert read_manifest(tmp_path)["model"]["backbone"] == "small"  # the manifest names its backbone
+    assert read_manifest(tmp_path)["model"]["backbone"] == backbone  # not left to the default
     loaded, _ = load_checkpoint(tmp_path)
     x = torch.randn(2, 3, 120, 160)
     with torch.no_grad():
         assert all(torch.equal(a, b) for a, b in zip(loaded(x), model(x)))
-    assert type(loaded.backbone).__name__ == "MobileNetSmall"
+    assert type(loaded.backbone) is BACKBONES[backbone]
