@@ -229,7 +229,7 @@ class ResNetTiny(nn.Module):
 
     Shapes at 160x120: 80x60x16 -> 40x30x32 -> 20x15x64 -> 10x8x96 (+block) -> 5x4x192 (+block) -> 5x4x384.
     The residual blocks sit on the last two stages, where a 3x3 conv costs least per parameter; one more at
-    20x15 made a step about 20 % slower and the ONNX latency higher than ``small``'s (docs/training.md)."""
+    20x15 made a step about 20 % slower and the ONNX latency higher than ``small``'s (docs/models.md)."""
 
     default_conf = {
         "pretrained": False,            # accepted for the common interface; no weights are packaged, ignored
