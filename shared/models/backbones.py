@@ -5,9 +5,9 @@
 * ``small``: a MobileNetV3-small-like net trained from scratch; needs nothing; few FLOPs, but its depthwise
   5x5 convolutions, squeeze-excitation and hard-swish are slow to *train* on a CPU.
 * ``resnet-tiny``: dense 3x3 convolutions, batch norm and ReLU, two basic residual blocks, from scratch;
-  about 2x cheaper per training iteration than ``small`` on a CPU and no slower on the client; as accurate
-  on the training and snow scans, worse at night (docs/models.md "Backbones"). ``resnet-tiny-in``: the
-  same with each input image instance-normalised first (experimental).
+  about 2x cheaper per training iteration than ``small`` on a CPU and no slower on the client; held-out
+  error within ``small``'s seed-to-seed spread, not shown equal (docs/models.md "Backbones").
+  ``resnet-tiny-in``: the same with each input image instance-normalised first (experimental).
 
 Every backbone maps images [B, 3, H, W] to a stride-32 feature map [B, out_channels, ceil(H/32), ceil(W/32)]
 (5x4 at 160x120), exposes ``out_channels``, and takes a conf merged over its commented ``default_conf``.
