@@ -133,7 +133,7 @@ def command(
                                   help="replay-buffer sizes of the replay sweep (fractions of all data seen)"),
     work: Path = typer.Option(Path("runs/bench"), help="cache of every stage"),
     max_iters: int = typer.Option(MAX_ITERS, help="iteration cap of the from-scratch trainings"),
-    backbone: str = typer.Option("small", help="small | lite0 | auto"),
+    backbone: str = typer.Option("small", help="small | resnet-tiny | lite0 | auto"),
     batch_size: int = typer.Option(32, "--batch-size", help="training batch of every model (rounds take "
                                                             "their parent's); iterations follow the budget rule"),
     threads: int = typer.Option(1, help="torch threads for training (2 only on otherwise idle cores)"),

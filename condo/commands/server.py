@@ -158,7 +158,7 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
                data_dir: Path = typer.Argument(..., help="labelled dataset (7-Scenes layout / condo.json)"),
                arch: str = typer.Option("posenet", help="posenet | posetransformer"),
                max_iters: int = typer.Option(MAX_ITERS, help="cap of the initial training's iterations"),
-               backbone: str = typer.Option("small", help="small | lite0 | auto"),
+               backbone: str = typer.Option("small", help="small | resnet-tiny | lite0 | auto"),
                teacher: str = typer.Option("hloc", help="teacher kind: hloc | retrieval | external | ..."),
                teacher_conf: str = typer.Option("{}", help="teacher settings as JSON"),
                seed: int = typer.Option(0, help="seed of training and of the held-out split"),
