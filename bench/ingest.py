@@ -179,8 +179,8 @@ def prepare_data_dir(data_dir: Path) -> None:
 
 
 def start(kind: str, data_dir: Path, port: int, token: str, workers: int = 1) -> subprocess.Popen:
-    from condo.commands.server import server_options
     from condo.demo.services import service_env
+    from server.core.config import server_options
 
     env = service_env(data_dir, token, "bench-admin-" + secrets.token_urlsafe(8), {"auto_rounds": "false"})
     if kind == "real":
@@ -241,7 +241,7 @@ def run(conf: dict | None = None) -> dict:
     results["ratio"] = round(results["real"]["per_s"] / max(results["bare"]["per_s"], 1e-9), 3)
     results["load"] = [round(x, 2) for x in os.getloadavg()]  # 1/5/15-min load after the runs: how shared the CPU was
     results["conf"] = conf
-    from condo.commands.server import server_options
+    from server.core.config import server_options
 
     results["uvicorn"] = server_options()  # the loop and HTTP parser both servers ran
     return results

@@ -68,7 +68,7 @@ def _report(progress, label: str):
 def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int, height: int,
            negatives: int, cache_dir: Path, refresh: bool = False, progress=None) -> tuple[dict, list[dict]]:
     """Open-gate rows per condition ({condition: rows}) and for the negatives, from the cache when it fits."""
-    from bench.teacher import measure, measure_negatives, negative_images
+    from bench.teacher_measure import measure, measure_negatives, negative_images
 
     base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "gate": RECORD_GATE}
     by_condition = {}

@@ -25,18 +25,6 @@ def _logging(level: str, fmt: str = "text") -> None:
     configure(level, fmt)
 
 
-def server_options() -> dict[str, str]:
-    """uvicorn's event loop and HTTP parser: uvloop and httptools when installed (``uvicorn[standard]``,
-    in the server extra), else asyncio and pure-Python h11. `condo bench ingest` runs its bare endpoint
-    with the same two, so its ratio compares applications, not HTTP stacks (docs/input.md, "Ingest")."""
-    import importlib.util
-
-    def have(module: str) -> bool:
-        return importlib.util.find_spec(module) is not None
-
-    return {"loop": "uvloop" if have("uvloop") else "asyncio", "http": "httptools" if have("httptools") else "h11"}
-
-
 def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
           port: int = typer.Option(8000, help="TCP port"),
           workers: int = typer.Option(1, help="server processes sharing the port (uvicorn workers); each has "
@@ -49,6 +37,7 @@ def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
         import uvicorn
 
         from server.api.app import create_app
+        from server.core.config import server_options
         from server.core.db import DatabaseNotAtHead
 
     settings = server_settings()

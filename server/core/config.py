@@ -166,3 +166,15 @@ class Settings(BaseSettings):
     @property
     def scene_dir(self) -> Path:
         return self.data_dir / "scenes"
+
+
+def server_options() -> dict[str, str]:
+    """uvicorn's event loop and HTTP parser: uvloop and httptools when installed (``uvicorn[standard]``,
+    in the server extra), else asyncio and pure-Python h11. `condo bench ingest` runs its bare endpoint
+    with the same two, so its ratio compares applications, not HTTP stacks (docs/input.md, "Ingest")."""
+    import importlib.util
+
+    def have(module: str) -> bool:
+        return importlib.util.find_spec(module) is not None
+
+    return {"loop": "uvloop" if have("uvloop") else "asyncio", "http": "httptools" if have("httptools") else "h11"}

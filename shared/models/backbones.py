@@ -247,7 +247,7 @@ class ResNetTiny(nn.Module):
             raise ValueError(f"widths {conf['widths']} and blocks {conf['blocks']} need one entry per stage")
         layers: list[nn.Module] = []
         cin = 3
-        for width, blocks in zip(conf["widths"], conf["blocks"]):
+        for width, blocks in zip(conf["widths"], conf["blocks"], strict=True):
             layers += _conv_bn_relu(cin, width, 3, 2)
             layers += [BasicBlock(width) for _ in range(blocks)]
             cin = width

@@ -8,7 +8,7 @@ import os
 from typer.testing import CliRunner
 
 from condo.cli import app
-from condo.commands.server import server_options
+from server.core.config import server_options
 
 
 def test_serve_picks_the_c_parser_and_loop_when_installed():

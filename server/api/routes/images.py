@@ -156,7 +156,7 @@ async def _ensure_blob(settings: Settings, rel: str, data: bytes) -> None:
     if store.local_path(rel) is not None:
         rewritten = ensure_blob(store, rel, data)
     else:
-        rewritten = await run_in_threadpool(ensure_blob, store, rel, data)
+        rewritten = await _in_thread(ensure_blob, store, rel, data)
     if rewritten:
         logger.warning("blob %s was deleted by a concurrent eviction as its row committed; written again", rel)
 

@@ -60,5 +60,5 @@ def test_a_checkpoint_loads_with_the_backbone_its_manifest_names(tmp_path, backb
     loaded, _ = load_checkpoint(tmp_path)
     x = torch.randn(2, 3, 120, 160)
     with torch.no_grad():
-        assert all(torch.equal(a, b) for a, b in zip(loaded(x), model(x)))
+        assert all(torch.equal(a, b) for a, b in zip(loaded(x), model(x), strict=True))
     assert type(loaded.backbone) is BACKBONES[backbone]
