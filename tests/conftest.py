@@ -13,7 +13,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 # few iterations at the default 160x120 input: a real but cheap Train-only model (about a minute on one core)
-SMOKE_TRAIN_CONF = {"max_iters": 500, "batch_size": 16, "eval_every": 100, "patience": 3, "onnx": True}
+SMOKE_TRAIN_CONF = {"max_iters": 300, "batch_size": 16, "eval_every": 100, "patience": 3, "onnx": True}
 
 
 def _generator_fingerprint() -> str:

@@ -9,8 +9,8 @@ from server.training.samples import samples_from_frames
 from shared.checkpoint import load_checkpoint, read_manifest
 
 # Held-out tolerance: the two runs see the same global batches but different augmentation draws and per-rank
-# BatchNorm statistics (16 images instead of 32), so the models differ; after the same iterations (a quarter
-# of the budget: 58) their held-out median may differ by 25 % plus 5 cm.
+# BatchNorm statistics (8 images instead of 16), so the models differ; after the same iterations (a quarter
+# of the budget) their held-out median may differ by 25 % plus 5 cm.
 TOLERANCE, SLACK_M = 0.25, 0.05
 
 
