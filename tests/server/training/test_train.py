@@ -1,7 +1,6 @@
 import numpy as np
 import onnxruntime as ort
 import torch
-from conftest import SMOKE_TRAIN_CONF
 
 from server.data.scans import load_dataset, split
 from server.training.evaluate import evaluate_dataset, evaluate_model
@@ -25,7 +24,7 @@ def test_short_training_beats_the_mean_pose_baseline_by_a_wide_margin(smoke_data
 
 def test_manifest_records_the_budget_from_the_iterations_to_converge(smoke_checkpoint):
     manifest = read_manifest(smoke_checkpoint)
-    assert 0 < manifest["iterations"] <= manifest["iterations_run"] <= SMOKE_TRAIN_CONF["max_iters"]
+    assert 0 < manifest["iterations"] <= manifest["iterations_run"] <= manifest["train_conf"]["max_iters"]
     assert manifest["budget_b"] == manifest["iterations"] * manifest["batch_size"] / manifest["num_labelled"]
 
 
