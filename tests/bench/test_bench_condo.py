@@ -1,6 +1,6 @@
 """`condo bench condo` end to end on the smoke preset: the JSON the issue specifies, from real stages.
 
-The ground-truth teacher keeps labelling instant; a few dozen iterations of batch 8 keep training cheap (the
+The ground-truth teacher keeps labelling instant; twenty iterations of batch 8 keep training cheap (the
 budget rule's iteration counts do not depend on the batch: b is measured in samples). The run
 (with the optional Re-train with teacher labels) is shared by this module's tests, one property each.
 """
@@ -16,13 +16,13 @@ from condo.cli import app
 from shared.checkpoint import read_manifest
 
 ERRORS = {"median_m", "median_deg", "mean_m", "mean_deg"}
-BATCH = 8
+BATCH, CAP = 8, 20  # batch and Train-only iteration cap of every run here
 
 
 @pytest.fixture(scope="module")
 def bench_run(smoke_dataset, tmp_path_factory):
     work = tmp_path_factory.mktemp("bench")
-    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", "40",
+    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", str(CAP),
             "--batch-size", str(BATCH), "--sweep", "replay", "--retrain-teacher", "--work", str(work), "--json"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
@@ -90,7 +90,7 @@ def test_a_different_iteration_cap_or_backbone_gets_its_own_model_stages(smoke_d
     from bench.condo import Bench
 
     def models(**conf):
-        return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": 40, "backbone": "small", **conf},
+        return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": CAP, "backbone": "small", **conf},
                      quiet=True).models
 
     assert len({models(), models(max_iters=80), models(backbone="lite0"), models(batch_size=8)}) == 4
@@ -102,7 +102,7 @@ def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_r
 
     _, work, _, _ = bench_run
     bench = Bench(smoke_dataset, setting_dir(work, smoke_dataset.name, 0), "posenet", 0,
-                  {"max_iters": 40, "backbone": "small", "batch_size": BATCH}, quiet=True)
+                  {"max_iters": CAP, "backbone": "small", "batch_size": BATCH}, quiet=True)
     floor = read_manifest(bench.train_only())["iterations"]
     # validating every iteration with patience 1, early stopping alone would end it at the first dip
     run = bench.retrain("retrain-floor", bench.labelled(), {"max_iters": 60, "eval_every": 1, "patience": 1})
@@ -132,7 +132,7 @@ def test_every_from_scratch_model_carries_a_converged_flag_by_its_best_checkpoin
     assert set(result["converged"]) == {"train_only", "retrain_gt", "retrain_teacher"}
     for name, flag in result["converged"].items():
         assert flag == (it["best"][name] < 0.9 * it["cap"][name])
-    assert result["converged"]["train_only"] is False  # 40 iterations: its best is at (or near) the cap
+    assert result["converged"]["train_only"] is False  # 20 iterations: its best is at (or near) the cap
 
 
 def test_retrain_with_gt_is_capped_by_the_budget_rule_on_s_and_delta(bench_run, smoke_dataset):
@@ -140,7 +140,7 @@ def test_retrain_with_gt_is_capped_by_the_budget_rule_on_s_and_delta(bench_run, 
 
     result, work, _, _ = bench_run
     bench = Bench(smoke_dataset, setting_dir(work, smoke_dataset.name, 0), "posenet", 0,
-                  {"max_iters": 40, "backbone": "small", "batch_size": BATCH}, quiet=True)
+                  {"max_iters": CAP, "backbone": "small", "batch_size": BATCH}, quiet=True)
     train_set, _ = bench.retrain_sets(bench.ground_truth_after())
     assert len(train_set) > len(bench.labelled())  # S ∪ Δ, Δ's validation chunks held back
     rule = math.ceil(result["budget_b"] * len(train_set) / BATCH)
@@ -161,7 +161,7 @@ def test_compute_sets_condo_s_rounds_beside_a_converged_retrain_after_every_reve
 
 def test_seeds_run_the_main_table_per_seed_and_report_mean_and_spread(bench_run, smoke_dataset):
     _, work, _, _ = bench_run  # seed 0 comes from the shared run's cache
-    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", "40",
+    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", str(CAP),
             "--batch-size", str(BATCH), "--seeds", "0,1", "--work", str(work), "--json"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output

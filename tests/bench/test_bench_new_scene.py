@@ -4,7 +4,7 @@ its inference scans and the first scene after the last round.
 
 The two-scene dataset is the smoke preset's scans (scene ``block``) beside a mirrored copy of them 100 m
 away (scene ``annex``): real PNG frames in the condo layout, a second scene at test size. The ground-truth
-teacher and 40 iterations keep it cheap; the numbers are not measurements, the schedule and table are.
+teacher and 20 iterations of batch 8 keep it cheap; the numbers are not measurements, the schedule and table are.
 """
 
 import json
@@ -44,7 +44,7 @@ def new_scene_run(smoke_dataset, tmp_path_factory):
     data = _two_scenes(smoke_dataset, tmp_path_factory.mktemp("two-scenes") / "two-scenes")
     work = tmp_path_factory.mktemp("bench")
     args = ["bench", "condo", "--data", str(data), "--arch", "posetransformer", "--teacher", "gt",
-            "--max-iters", "40", "--batch-size", "8", "--work", str(work)]
+            "--max-iters", "20", "--batch-size", "8", "--work", str(work)]
     result = CliRunner().invoke(app, [*args, "--json"])
     assert result.exit_code == 0, result.output
     return json.loads(result.stdout), args
