@@ -1,4 +1,5 @@
-"""Session fixtures shared by every test package: the smoke dataset and a Train-only model on it."""
+"""Session fixtures shared by every test package: the smoke dataset, a Train-only model on it, and a data dir
+bootstrapped by the real commands."""
 
 from __future__ import annotations
 
@@ -49,6 +50,20 @@ def smoke_checkpoint(tmp_path_factory, smoke_dataset) -> Path:
     out = tmp_path_factory.mktemp("smoke-ckpt") / "v1"
     train_model(load_dataset(smoke_dataset), "posenet", out, SMOKE_TRAIN_CONF)
     return out
+
+
+@pytest.fixture(scope="session")
+def bootstrapped(tmp_path_factory, smoke_dataset) -> Path:
+    """A data dir after `condo db upgrade` and `condo scene init smoke ... --max-iters 30` (version 1), made once
+    by real processes; read-only for tests (copy it: the worker tests' `data_dir`, `obs_helpers`)."""
+    from processes import condo, condo_env
+
+    data_dir = tmp_path_factory.mktemp("bootstrapped") / "data"
+    env = condo_env(data_dir, "client-bootstrap", "admin-bootstrap")  # tokens live in the env, not the dir
+    condo("db", "upgrade", env=env)
+    out = condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet", "--max-iters", "30", env=env)
+    assert "published version 1" in out.stdout
+    return data_dir
 
 
 @pytest.fixture(scope="session")

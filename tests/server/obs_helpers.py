@@ -1,5 +1,5 @@
 """Helpers of the observability tests (tests/server/test_metrics.py, test_logging.py): real `condo`
-processes, a bootstrapped smoke scene (made once per test session, copied per use), Prometheus parsing."""
+processes, copies of the session's bootstrapped smoke scene (tests/conftest.py), Prometheus parsing."""
 
 from __future__ import annotations
 
@@ -13,23 +13,14 @@ from prometheus_client.parser import text_string_to_metric_families
 from condo.demo.services import free_port, wait_for  # noqa: F401  (re-exported for the tests)
 
 CLIENT, ADMIN, METRICS = "client-obs", "admin-obs", "metrics-obs"
-_bootstrapped: dict[str, Path] = {}
-
-
 def condo_env(data_dir: Path, **overrides: str) -> dict[str, str]:
     return processes.condo_env(data_dir, CLIENT, ADMIN, CONDO_METRICS_TOKEN=METRICS, **overrides)
 
 
-def bootstrapped_copy(tmp_path_factory, smoke_dataset) -> Path:
-    """A private copy of a data dir after `condo db upgrade` + `condo scene init smoke` (version 1)."""
-    if "dir" not in _bootstrapped:
-        data_dir = tmp_path_factory.mktemp("obs-bootstrapped") / "data"
-        env = condo_env(data_dir)
-        condo("db", "upgrade", env=env)
-        condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet", "--max-iters", "30", env=env)
-        _bootstrapped["dir"] = data_dir
+def bootstrapped_copy(tmp_path_factory, bootstrapped: Path) -> Path:
+    """A private copy of the session's bootstrapped data dir (`condo db upgrade` + `condo scene init smoke`)."""
     copy = tmp_path_factory.mktemp("obs-data") / "data"
-    shutil.copytree(_bootstrapped["dir"], copy)
+    shutil.copytree(bootstrapped, copy)
     return copy
 
 

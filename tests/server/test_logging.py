@@ -80,8 +80,8 @@ def test_request_id_is_echoed_and_on_every_line_of_its_request(served):
     assert not any(line.get("request_id") for line in lines if "Started server process" in line["message"])
 
 
-def test_worker_lines_carry_the_worker_id(tmp_path_factory, smoke_dataset, tmp_path):
-    data_dir = bootstrapped_copy(tmp_path_factory, smoke_dataset)
+def test_worker_lines_carry_the_worker_id(tmp_path_factory, smoke_dataset, bootstrapped, tmp_path):
+    data_dir = bootstrapped_copy(tmp_path_factory, bootstrapped)
     env = condo_env(data_dir, CONDO_LOG_FORMAT="json", CONDO_POLL_S="0.2", CONDO_AUTO_ROUNDS="false")
     settings = Settings(data_dir=data_dir, client_tokens=CLIENT, _env_file=None)
     from fastapi.testclient import TestClient

@@ -124,10 +124,10 @@ def test_pool_sizes_by_status_per_scene_are_read_at_scrape_time(server):
 # --- the worker ---------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def worked(tmp_path_factory, smoke_dataset):
+def worked(tmp_path_factory, smoke_dataset, bootstrapped):
     """A real worker (in-process, its metrics served on a free port) that labelled 10 uploads and ran one
     round; yields (worker, metrics URL, settings)."""
-    data_dir = bootstrapped_copy(tmp_path_factory, smoke_dataset)
+    data_dir = bootstrapped_copy(tmp_path_factory, bootstrapped)
     settings = Settings(data_dir=data_dir, client_tokens=CLIENT, admin_token=ADMIN, auto_rounds=False,
                         publish_tolerance=1.0, _env_file=None)
     frames = load_dataset(smoke_dataset).by_role("inference")[0].frames[:10]

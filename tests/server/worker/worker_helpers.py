@@ -10,7 +10,6 @@ from processes import REPO, condo, start, stop  # noqa: F401  (re-exported for t
 from condo.demo.services import free_port, wait_for  # noqa: F401  (re-exported for the tests)
 
 CLIENT, ADMIN = "client-e2e", "admin-e2e"
-MAX_ITERS = 30  # the Train-only model only has to exist; the test is about the service
 
 
 def condo_env(data_dir: Path, **overrides: str) -> dict[str, str]:
