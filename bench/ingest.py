@@ -205,6 +205,8 @@ def cpu_seconds(pid: int) -> float:
         except OSError:
             return None
 
+    if not Path("/proc").is_dir():
+        return 0.0
     total = 0.0
     for p in [str(pid)] + [d.name for d in Path("/proc").iterdir() if d.name.isdigit()]:
         fields = stat(p)

@@ -51,6 +51,7 @@ def serve(host: str = typer.Option("127.0.0.1", help="interface to bind"),
     if workers == 1:
         uvicorn.run(app, host=host, port=port, log_level=log_level.lower(), **server_options(), **extra)
         return
+    app.state.db.dispose()  # only the check's: each worker process opens its own
     os.environ[_WORKER_LOG_LEVEL] = log_level  # read by `worker_app` in each spawned process
     uvicorn.run(f"{__name__}:worker_app", factory=True, workers=workers, host=host, port=port,
                 log_level=log_level.lower(), **server_options(), **extra)

@@ -16,13 +16,18 @@ its bytes.
 from __future__ import annotations
 
 import hashlib
+import logging
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 
 from server.store.objects import ObjectStore, as_store
 
 EXTENSIONS = {"image/jpeg": "jpg", "image/png": "png"}
-TOMBSTONE = ".tomb"  # suffix of a blob a deleter has moved aside (one per key; `tombstone_of` inverts it)
+TOMBSTONE = ".tomb"  # suffix of a blob a deleter has moved aside: ``<key>.<nonce>.tomb``, one per attempt, so
+                     # two deleters of one key never share (and overwrite) a tombstone; `tombstone_of` inverts it
+
+logger = logging.getLogger(__name__)
 
 
 def blob_relpath(sha256: str, content_type: str) -> str:
@@ -60,21 +65,24 @@ def delete_unless_referenced(store: ObjectStore | Path, rel: str, referenced: Ca
     store = as_store(store)
     if referenced():
         return False
-    tomb = rel + TOMBSTONE
+    tomb = f"{rel}.{secrets.token_hex(8)}{TOMBSTONE}"
     try:
         store.move(rel, tomb)
     except FileNotFoundError:
         return True
     if referenced():
-        store.move(tomb, rel)
+        try:
+            store.move(tomb, rel)
+        except FileNotFoundError:  # not ours to lose: the committed row's writer rewrites its bytes
+            logger.error("tombstone %s vanished before it could be moved back to %s", tomb, rel)
         return False
     store.delete(tomb)
     return True
 
 
 def tombstone_of(key: str) -> str | None:
-    """The blob key a tombstone stands for, or None when ``key`` is no tombstone."""
-    return key[:-len(TOMBSTONE)] if key.endswith(TOMBSTONE) else None
+    """The blob key a tombstone (``<key>.<nonce>.tomb``) stands for, or None when ``key`` is no tombstone."""
+    return key[:-len(TOMBSTONE)].rpartition(".")[0] or None if key.endswith(TOMBSTONE) else None
 
 
 def read_blob(store: ObjectStore | Path, rel: str) -> bytes:

@@ -241,10 +241,13 @@ class S3Store:
 
     def move(self, src: str, dst: str) -> None:
         """Server-side copy, then delete of ``src`` (S3 has no rename); FileNotFoundError when it is missing."""
-        if self.stat(src) is None:
-            raise FileNotFoundError(self.uri(src))
-        self.client.copy_object(Bucket=self.bucket, Key=self._key(dst),
-                                CopySource={"Bucket": self.bucket, "Key": self._key(src)})
+        try:
+            self.client.copy_object(Bucket=self.bucket, Key=self._key(dst),
+                                    CopySource={"Bucket": self.bucket, "Key": self._key(src)})
+        except self.client.exceptions.ClientError as e:
+            if e.response.get("Error", {}).get("Code") in ("404", "NoSuchKey", "NotFound"):
+                raise FileNotFoundError(self.uri(src)) from None
+            raise
         self.delete(src)
 
     def delete_prefix(self, prefix: str) -> None:

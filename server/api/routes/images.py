@@ -150,13 +150,20 @@ def _check_and_write_blob(settings: Settings, data: bytes, sha: str, info: image
 
 
 async def _ensure_blob(settings: Settings, rel: str, data: bytes) -> None:
-    """`ensure_blob` after the row committed (docs/input.md, "Deleting a shared blob"): a stat of a local
-    file costs microseconds, so only a remote store's goes to the thread pool."""
+    """`ensure_blob` after the row committed (docs/server.md, "Deleting a shared blob"): a local file that is
+    there costs one stat here; a rewrite, or a remote store's check, runs on the upload threads. A failure is
+    503 (the row stands; the same request again, answered as a duplicate, repairs the bytes)."""
     store = blob_store(settings)
-    if store.local_path(rel) is not None:
-        rewritten = ensure_blob(store, rel, data)
-    else:
+    try:
+        if store.local_path(rel) is not None and store.exists(rel):
+            return  # the common case: one stat, no thread hop
         rewritten = await _in_thread(ensure_blob, store, rel, data)
+    except Exception as e:  # the row is committed; the same request again repairs its bytes
+        if is_disk_full(e):
+            raise _storage_full(e) from e
+        logger.error("blob %s could not be checked or rewritten after its row committed: %s", rel, e)
+        raise ApiError(503, "storage_unavailable", "the image was recorded but its bytes could not be "
+                       "verified; send the same request again", {"Retry-After": "5"}) from e
     if rewritten:
         logger.warning("blob %s was deleted by a concurrent eviction as its row committed; written again", rel)
 
@@ -215,7 +222,7 @@ async def _read_upload(request: Request, media_type: str, metadata_header: str |
 
 
 @router.post("/scenes/{scene}/images", status_code=201, response_model=ImageAccepted,
-             responses=responses(401, 403, 404, 409, 413, 415, 422, 507), openapi_extra=UPLOAD_BODY,
+             responses=responses(401, 403, 404, 409, 413, 415, 422, 503, 507), openapi_extra=UPLOAD_BODY,
              operation_id="uploadImage", summary="Upload one image (JPEG/PNG) to a scene's pool",
              description="Stores one image in the scene's pool for the teacher to label (client token). "
                          "Every check runs before anything is written; 201 means the bytes are fsynced and the "
@@ -263,8 +270,9 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
         blob = await _in_thread(_check_and_write_blob, settings, data, sha, info)
         answer = await _write(writer, lambda s: _store(scene, blob, meta, idem, s))
         reserved = False  # the key row now holds the answer
-        if not answer.duplicate:  # a deleter of another row with these bytes may have raced our commit
-            await _ensure_blob(settings, blob.blob_path, data)
+        # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
+        # repairs a row whose earlier answer failed here)
+        await _ensure_blob(settings, blob.blob_path, data)
         logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, info.content_type,
                     info.width, info.height, len(data), ", duplicate" if answer.duplicate else "")
         return JSONResponse(answer.model_dump(), status_code=201)

@@ -17,7 +17,7 @@ from sqlalchemy import select
 from server.core.config import Settings
 from server.core.db import Database, upgrade
 from server.store import gc, pool
-from server.store.blobs import TOMBSTONE, delete_unless_referenced, ensure_blob, put_blob
+from server.store.blobs import TOMBSTONE, delete_unless_referenced, ensure_blob, put_blob, tombstone_of
 from server.store.images import StoredBlob, create_upload
 from server.store.objects import LocalStore
 from server.store.tables import EVICTED, Image, Scene
@@ -93,7 +93,7 @@ def test_a_row_that_commits_between_the_move_and_the_check_keeps_its_blob(db, st
 
     assert not delete_unless_referenced(store, rel, referenced)
     assert checks == [True, False]  # checked before the move, and again after it
-    assert store.get(rel) == data and not store.exists(rel + TOMBSTONE)
+    assert store.get(rel) == data and not [i for i in store.list() if i.key.endswith(TOMBSTONE)]
 
 
 def test_eviction_keeps_a_blob_another_scene_still_uses(db, store):
@@ -110,12 +110,33 @@ def test_gc_moves_back_the_tombstone_of_a_deleter_that_died_before_its_check(db,
     data = jpeg()
     _, rel = put_blob(store, data, "image/jpeg")
     upload_row(db, "b", data, rel)
-    store.move(rel, rel + TOMBSTONE)  # the deleter moved it aside, then was killed
+    tomb = f"{rel}.0123456789abcdef{TOMBSTONE}"
+    store.move(rel, tomb)  # the deleter moved it aside, then was killed
     _, lone = put_blob(store, b"no row has these bytes", "image/jpeg")
-    store.move(lone, lone + TOMBSTONE)
+    lone_tomb = f"{lone}.fedcba9876543210{TOMBSTONE}"
+    store.move(lone, lone_tomb)
     old = time.time() - 60
-    for key in (rel + TOMBSTONE, lone + TOMBSTONE):
+    for key in (tomb, lone_tomb):
         os.utime(store.path(key), (old, old))
     collected = gc.collect(db, settings)
-    assert store.get(rel) == data and not store.exists(rel + TOMBSTONE)
-    assert not store.exists(lone + TOMBSTONE) and collected.orphan_blobs == 1
+    assert store.get(rel) == data and not store.exists(tomb)
+    assert not store.exists(lone_tomb) and collected.orphan_blobs == 1
+
+
+def test_each_delete_attempt_moves_the_blob_to_a_tombstone_of_its_own(store):
+    """Two deleters of one key at once never share (and overwrite) one tombstone."""
+    data = jpeg()
+    _, rel = put_blob(store, data, "image/jpeg")
+    tombs = []
+    for _ in range(2):
+        calls = []
+
+        def referenced(calls=calls) -> bool:  # no row before the move; a row after it: moved back
+            calls.append(1)
+            if len(calls) == 2:
+                tombs.extend(i.key for i in store.list() if i.key.endswith(TOMBSTONE))
+            return len(calls) == 2
+
+        assert not delete_unless_referenced(store, rel, referenced)
+    assert len(set(tombs)) == 2 and all(tombstone_of(t) == rel for t in tombs)
+    assert store.get(rel) == data
