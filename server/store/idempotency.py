@@ -88,8 +88,8 @@ def reserve_key(session: Session, principal: str, key: str, owner: str, lease_s:
         # conditional on what was read: two retries racing for a stale key (READ COMMITTED) cannot both win
         taken = session.execute(update(IdempotencyKey).where(
             IdempotencyKey.principal == principal, IdempotencyKey.key == key, IdempotencyKey.state == IN_FLIGHT,
-            IdempotencyKey.owner.is_(row.owner) if row.owner is None else IdempotencyKey.owner == row.owner,
-            IdempotencyKey.beat_at.is_(None) if row.beat_at is None else IdempotencyKey.beat_at == row.beat_at,
+            IdempotencyKey.owner.is_not_distinct_from(row.owner),  # NULL-safe equality (IS on SQLite)
+            IdempotencyKey.beat_at.is_not_distinct_from(row.beat_at),
         ).values(owner=owner, beat_at=now, created_at=now, fingerprint=None)
             .execution_options(synchronize_session=False)).rowcount
         if taken:
