@@ -208,7 +208,7 @@ def cpu_seconds(pid: int) -> float:
     if not Path("/proc").is_dir():
         return 0.0
     total = 0.0
-    for p in [str(pid)] + [d.name for d in Path("/proc").iterdir() if d.name.isdigit()]:
+    for p in (d.name for d in Path("/proc").iterdir() if d.name.isdigit()):  # the process itself is listed too
         fields = stat(p)
         if fields is not None and (p == str(pid) or fields[1] == str(pid)):  # fields[1]: the parent pid
             total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

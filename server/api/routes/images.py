@@ -132,9 +132,11 @@ async def _in_thread(fn, *args):
                                                             fn, *args)
 
 
-def _check_and_write_blob(settings: Settings, data: bytes, sha: str, info: imagecheck.ImageInfo) -> StoredBlob:
-    """Decode check (422), then the blob (fsynced): the row comes after, so a crash between them leaves
-    an orphan blob (collected by `server.store.gc`), never a row without its bytes."""
+def _check_and_write_blob(settings: Settings, data: bytes, info: imagecheck.ImageInfo) -> StoredBlob:
+    """Hash, decode check (422), then the blob (fsynced): the row comes after, so a crash between them leaves
+    an orphan blob (collected by `server.store.gc`), never a row without its bytes. On the upload threads:
+    hashing, decoding and fsync release the GIL, and the event loop must not wait to take it back."""
+    sha = hashlib.sha256(data).hexdigest()  # once: the fingerprint and the blob name both use it
     try:
         imagecheck.decode_check(data, info)
     except imagecheck.InvalidImage as e:
@@ -255,10 +257,8 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
     try:
         data, declared, metadata_json = await _read_upload(request, media_type, metadata_header)
         meta = parse_metadata(metadata_json)
-        sha = hashlib.sha256(data).hexdigest()  # once: the fingerprint and the blob name both use it
-        fingerprint = _fingerprint(scene, sha, meta)
-        if previous is not None:
-            if previous.fingerprint != fingerprint:
+        if previous is not None:  # a retry of a request that has its answer: the same request, the same answer
+            if previous.fingerprint != _fingerprint(scene, hashlib.sha256(data).hexdigest(), meta):
                 raise ApiError(422, "idempotency_key_reused",
                                f"Idempotency-Key {idempotency_key!r} was used for a different request")
             return JSONResponse(previous.response, status_code=previous.status_code or 201)
@@ -266,8 +266,9 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
             info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
         except imagecheck.InvalidImage as e:
             raise ApiError(422, e.error, str(e)) from e
-        idem = IdempotentRequest(principal, idempotency_key, fingerprint, writer.owner) if reserved else None
-        blob = await _in_thread(_check_and_write_blob, settings, data, sha, info)
+        blob = await _in_thread(_check_and_write_blob, settings, data, info)
+        idem = (IdempotentRequest(principal, idempotency_key, _fingerprint(scene, blob.sha256, meta), writer.owner)
+                if reserved else None)
         answer = await _write(writer, lambda s: _store(scene, blob, meta, idem, s))
         reserved = False  # the key row now holds the answer
         # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
