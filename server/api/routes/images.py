@@ -33,7 +33,7 @@ from server.api.errors import ApiError, responses
 from server.core.config import Settings
 from server.core.db import Database
 from server.store import group_commit
-from server.store.blobs import ensure_blob, put_blob
+from server.store.blobs import blob_relpath, ensure_blob, put_blob
 from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, reserve_key
 from server.store.images import StoredBlob, create_upload
 from server.store.objects import blob_store
@@ -258,9 +258,13 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
         data, declared, metadata_json = await _read_upload(request, media_type, metadata_header)
         meta = parse_metadata(metadata_json)
         if previous is not None:  # a retry of a request that has its answer: the same request, the same answer
-            if previous.fingerprint != _fingerprint(scene, hashlib.sha256(data).hexdigest(), meta):
+            sha = hashlib.sha256(data).hexdigest()
+            if previous.fingerprint != _fingerprint(scene, sha, meta):
                 raise ApiError(422, "idempotency_key_reused",
                                f"Idempotency-Key {idempotency_key!r} was used for a different request")
+            if (previous.status_code or 201) == 201:  # its first answer may have been the 503 below: repair
+                info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
+                await _ensure_blob(settings, blob_relpath(sha, info.content_type), data)
             return JSONResponse(previous.response, status_code=previous.status_code or 201)
         try:
             info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)

@@ -176,6 +176,19 @@ def test_same_key_same_payload_replays_the_answer(client, jpeg):
     assert again.json() == first.json()
 
 
+def test_same_key_again_rewrites_bytes_lost_after_the_first_answer(client, db, settings, jpeg):
+    """The first answer's bytes vanished (a concurrent eviction, its answer a 503 after the commit): the
+    retry that replays the answer also writes them back."""
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k-lost"}
+    first = client.post(URL, content=jpeg, headers=headers)
+    with db.session() as s:
+        blob = settings.blob_dir / s.get(Image, first.json()["id"]).blob_path
+    blob.unlink()
+    again = client.post(URL, content=jpeg, headers=headers)
+    assert again.status_code == 201 and again.json() == first.json()
+    assert blob.read_bytes() == jpeg
+
+
 def test_same_key_other_payload_is_422(client, db, settings, jpeg, png):
     client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k"})
     r = client.post(URL, content=png, headers={**client_auth(), "Content-Type": "image/png", "Idempotency-Key": "k"})
