@@ -21,9 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from server.core.db import Database
 from server.store.blobs import delete_unless_referenced
 from server.store.objects import ObjectStore
 from server.store.tables import (
@@ -157,26 +158,38 @@ def referenced_ids(s: Session) -> tuple[set[int], int | None]:
     return ids, legacy
 
 
-def delete_evicted_blobs(s: Session, blobs: ObjectStore | Path) -> int:
+def delete_evicted_blobs(db: Database, blobs: ObjectStore | Path) -> int:
     """Delete the files (``blobs``: the blob store, or its directory) of evicted images that no unfinished
     round references and no other image row may still need (blobs are content-addressed, so another scene's
     row, or an upload committing right now, can share one: `server.store.blobs.delete_unless_referenced`).
-    Marks them in the caller's transaction; returns the count."""
-    referenced, legacy = referenced_ids(s)
+    Returns how many rows gave up their blob (deleted, or left to the rows that share it).
+
+    No file or object-store call runs inside a write transaction (uploads would wait behind it): the
+    candidates come from one read, each delete's checks are fresh reads, and one short write marks the rows.
+    A crash in between leaves rows unmarked whose files may be gone; the next call deletes nothing twice
+    (a missing file counts as deleted) and marks them then."""
+    with db.session() as s:
+        referenced, legacy = referenced_ids(s)
+        candidates = [(i, path, r) for i, path, r in s.execute(select(Image.id, Image.blob_path, Image.round_id).where(
+            Image.status == EVICTED, Image.blob_deleted_at.is_(None)))]
 
     def in_use(image_id: int, round_id: int | None) -> bool:
         return image_id in referenced or (legacy is not None and round_id is not None and round_id <= legacy)
 
-    def needed_by_another(im: Image) -> bool:
-        others = s.execute(select(Image.id, Image.status, Image.round_id).where(
-            Image.blob_path == im.blob_path, Image.id != im.id, Image.blob_deleted_at.is_(None))).all()
+    def needed_by_another(image_id: int, path: str) -> bool:
+        with db.session() as s:
+            others = s.execute(select(Image.id, Image.status, Image.round_id).where(
+                Image.blob_path == path, Image.id != image_id, Image.blob_deleted_at.is_(None))).all()
         return any(status != EVICTED or in_use(i, r) for i, status, r in others)
 
-    gone = 0
-    for im in s.scalars(select(Image).where(Image.status == EVICTED, Image.blob_deleted_at.is_(None))).all():
-        if in_use(im.id, im.round_id):
+    released = []
+    for image_id, path, round_id in candidates:
+        if in_use(image_id, round_id):
             continue
-        delete_unless_referenced(blobs, im.blob_path, lambda im=im: needed_by_another(im))
-        im.blob_deleted_at = utcnow()
-        gone += 1
-    return gone
+        delete_unless_referenced(blobs, path, lambda i=image_id, p=path: needed_by_another(i, p))
+        released.append(image_id)
+    if released:
+        with db.write() as s:
+            s.execute(update(Image).where(Image.id.in_(released), Image.blob_deleted_at.is_(None))
+                      .values(blob_deleted_at=utcnow()))
+    return len(released)

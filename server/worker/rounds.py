@@ -90,8 +90,7 @@ def freeze(worker, job: Job) -> Round | None:
                         "skipped: " + ("no published version" if base is None else "no new labelled images"))
             return None
         s.expunge(row)
-    with worker.db.write() as s:  # after the freeze is durable: a file is never gone before its row says so
-        gone = pool.delete_evicted_blobs(s, blob_store(worker.settings))
+    gone = pool.delete_evicted_blobs(worker.db, blob_store(worker.settings))  # after the freeze is durable
     if gone:
         logger.info("round %d of %s: deleted %d evicted images' blobs", row.id, job.scene, gone)
     return row

@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 import pytest
-
 from typer.testing import CliRunner
 
 from bench.ingest import cpu_seconds
@@ -51,7 +50,7 @@ def test_server_cpu_counts_the_process_once_and_its_live_children():
             "while time.process_time() - t < 0.3: pass\n")
     child = burn + "print(time.process_time(), flush=True)\nsys.stdin.read()\n"  # alive, as uvicorn's workers
     parent = ("import subprocess\n" + burn
-              + f"c = subprocess.Popen([sys.executable, '-c', {child!r}], stdin=subprocess.PIPE, stdout=subprocess.PIPE)\n"
+              + f"c = subprocess.Popen([sys.executable, '-c', {child!r}], stdin=-1, stdout=-1)\n"  # -1: PIPE
               "print(time.process_time() + float(c.stdout.readline()), flush=True)\n"
               "sys.stdin.read()\nc.stdin.close()\nc.wait()\n")
     proc = subprocess.Popen([sys.executable, "-c", parent], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

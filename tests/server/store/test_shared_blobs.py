@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sqlite3
 import time
 
 import cv2
@@ -71,8 +72,7 @@ def test_an_upload_that_commits_after_another_scene_evicted_its_bytes_gets_them_
     _, rel = put_blob(store, data, "image/jpeg")
     evicted_row(db, data, rel)
     put_blob(store, data, "image/jpeg")  # scene b's upload: the same bytes are there, nothing written
-    with db.write() as s:  # scene a's round deletes its evicted blobs before b's row commits
-        assert pool.delete_evicted_blobs(s, store) == 1
+    assert pool.delete_evicted_blobs(db, store) == 1  # scene a's round, before b's row commits
     assert not store.exists(rel)
     upload_row(db, "b", data, rel)
     assert ensure_blob(store, rel, data)  # the writer's check after its commit writes the bytes again
@@ -101,9 +101,44 @@ def test_eviction_keeps_a_blob_another_scene_still_uses(db, store):
     _, rel = put_blob(store, data, "image/jpeg")
     evicted_row(db, data, rel)
     upload_row(db, "b", data, rel)
-    with db.write() as s:
-        pool.delete_evicted_blobs(s, store)
+    pool.delete_evicted_blobs(db, store)
     assert store.get(rel) == data
+
+
+def test_eviction_touches_no_file_while_holding_the_write_lock(db, store, settings):
+    """Uploads commit while a round deletes its evicted blobs: every move and delete happens with the
+    database's write lock free (a second connection can BEGIN IMMEDIATE at once)."""
+    class Probe(LocalStore):
+        lock_free: list[bool] = []
+
+        def _check(self):
+            con = sqlite3.connect(settings.data_dir / "condo.db", timeout=0)
+            try:
+                con.execute("BEGIN IMMEDIATE")
+                con.rollback()
+                self.lock_free.append(True)
+            except sqlite3.OperationalError:  # database is locked
+                self.lock_free.append(False)
+            finally:
+                con.close()
+
+        def move(self, src, dst):
+            self._check()
+            return super().move(src, dst)
+
+        def delete(self, key):
+            self._check()
+            return super().delete(key)
+
+    probe = Probe(settings.blob_dir)
+    for seed in range(3):
+        data = jpeg() + bytes([seed])  # three distinct blobs
+        _, rel = put_blob(probe, data, "image/jpeg")
+        evicted_row(db, data, rel)
+    assert pool.delete_evicted_blobs(db, probe) == 3
+    assert Probe.lock_free and all(Probe.lock_free)
+    with db.session() as s:
+        assert all(im.blob_deleted_at is not None for im in s.scalars(select(Image)))
 
 
 def test_gc_moves_back_the_tombstone_of_a_deleter_that_died_before_its_check(db, store, settings):

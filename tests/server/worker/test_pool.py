@@ -50,8 +50,7 @@ def freeze_round(db: Database, blobs, capacity) -> Round:
         job, _ = rounds.queue(s, "s", "auto")
         row = rounds.freeze(s, job, base_version=1, capacity=capacity)
         s.expunge(row)
-    with db.write() as s:
-        pool.delete_evicted_blobs(s, blobs)
+    pool.delete_evicted_blobs(db, blobs)
     return row
 
 
@@ -60,8 +59,7 @@ def finish_round(db: Database, blobs, row: Round) -> None:
         rounds.finish(s, row.id, published=True, reason="ok", iterations=1, loss=None, budget_b=None,
                       num_pool=len(row.sample_ids), val_before={}, val_after={}, version=2)
         s.get(Job, s.scalar(select(Job.id).where(Job.round_id == row.id))).state = "done"
-    with db.write() as s:
-        pool.delete_evicted_blobs(s, blobs)
+    pool.delete_evicted_blobs(db, blobs)
 
 
 def images(db: Database) -> list[Image]:
@@ -96,8 +94,7 @@ def test_a_blob_an_unfinished_round_references_is_kept_until_it_finishes(db, tmp
         for image in s.scalars(select(Image).where(Image.id.in_(new))):
             image.round_id = first.id
         dropped = pool.admit(s, s.get(Scene, "s"), new, capacity=6)
-    with db.write() as s:
-        pool.delete_evicted_blobs(s, blobs)
+    pool.delete_evicted_blobs(db, blobs)
     referenced = [im for im in images(db) if im.id in first.sample_ids and im.status == EVICTED]
     assert referenced and set(dropped) >= {im.id for im in referenced}
     assert all(blob_path(blobs, im.blob_path).is_file() for im in referenced)
