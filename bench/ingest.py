@@ -5,7 +5,8 @@ data dir with one registered scene, durability on (blob fsync + synchronous=FULL
 (b) `bare_app`, a pure ASGI app that reads the whole body and answers 201 with a small JSON. K client
 threads (one `httpx.Client` each) post real JPEG bodies for a bounded duration; every body is distinct (a
 JPEG comment segment carries a counter), so the server never takes its duplicate shortcut. The ratio is
-(a)'s acknowledged uploads per second over (b)'s; ``load`` is the machine's load average after the runs;
+(a)'s acknowledged uploads per second over (b)'s, after a short warm-up load that is not counted (every
+uvicorn worker started, caches filled); ``load`` is the machine's load average after the runs;
 ``cpu_ms`` is each server process's CPU time (user + system, all its threads, from ``/proc/PID/stat``) per
 acknowledged upload. Both servers run the same uvicorn configuration (`server_options`: httptools + uvloop
 when installed), so the ratio compares the application, not two HTTP stacks.
@@ -232,6 +233,8 @@ def run(conf: dict | None = None) -> dict:
             try:
                 wait_up(f"http://127.0.0.1:{port}", proc)
                 path = f"/v1/scenes/{SCENE}/images"
+                # warm-up, not counted: every worker process started and imported, caches filled
+                drive(f"http://127.0.0.1:{port}", token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path)
                 cpu0 = cpu_seconds(proc.pid)
                 results[kind] = drive(f"http://127.0.0.1:{port}", token, conf["clients"], conf["seconds"], jpeg,
                                       path).summary()
