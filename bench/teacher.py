@@ -8,6 +8,7 @@ accepted / wrong-accepted rates move with the thresholds: the measurements behin
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -24,6 +25,37 @@ from bench.teacher_measure import (
     one_thread,
     outcome,
 )
+
+
+def json_option(flag: str, text: str | None) -> dict:
+    """A JSON object given on the command line ({} when absent); anything else is a CLI error."""
+    from condo.errors import fail
+
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except ValueError as e:
+        fail(f"{flag}: not JSON ({e})")
+    if not isinstance(value, dict):
+        fail(f"{flag}: expected a JSON object, got {text!r}")
+    return value
+
+
+def digest_tag(conf: dict) -> str:
+    """'' for no overrides, else '-' and 8 hex digits of their JSON: names a map or cache per conf."""
+    return "" if not conf else "-" + hashlib.sha256(json.dumps(conf, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def map_build_conf(name: str, overrides: dict) -> dict:
+    """The build conf of extractor ``name`` (`server.teacher.mapping.FEATURES`) with ``overrides`` merged per
+    section, e.g. ``{"features": {"max_keypoints": 2048}}``."""
+    from server.teacher.mapping import feature_conf
+
+    conf = {k: dict(v) if isinstance(v, dict) else v for k, v in feature_conf(name).items()}
+    for key, value in overrides.items():
+        conf[key] = {**conf.get(key, {}), **value} if isinstance(value, dict) else value
+    return conf
 
 
 def command(
@@ -43,6 +75,10 @@ def command(
     cache: Path = typer.Option(None, "--cache", help="with --calibrate: where the evidence is cached, one JSON "
                                "per condition (default: DATA/teacher-calibration/EXTRACTOR-WxH-everyN)"),
     refresh: bool = typer.Option(False, "--refresh", help="with --calibrate: re-measure, ignoring the cache"),
+    query_conf: str = typer.Option(None, "--conf", help="JSON overrides of the hloc query conf, e.g. "
+                                   "'{\"features\": {\"max_keypoints\": 1024}}' (the gate stays open)"),
+    map_conf: str = typer.Option(None, "--map-conf", help="JSON overrides of the map build conf; the default map "
+                                 "file's name then carries a digest of it"),
 ) -> None:
     """ms/query on 1 core and accepted / wrong-accepted rate per condition, plus the gate sweep."""
     from condo.errors import fail
@@ -70,13 +106,15 @@ def command(
         fail("--features names no extractor")
     if calibrate:
         names = names[:1]
+    query_conf, map_conf = json_option("--conf", query_conf), json_option("--map-conf", map_conf)
+    tag, qtag = digest_tag(map_conf), digest_tag(query_conf)
     map_files = {n: (map_file if k == 0 and map_file else data_dir / (
-        "teacher-map.npz" if n == "sift" else f"teacher-map-{n}.npz")) for k, n in enumerate(names)}
+        f"teacher-map{tag}.npz" if n == "sift" else f"teacher-map-{n}{tag}.npz")) for k, n in enumerate(names)}
     for name, path in map_files.items():
         if not path.is_file():
             with progress_bar(f"build {name} map", None) as update:
                 try:
-                    build_map(dataset, path, conf={"features": name}, progress=update)
+                    build_map(dataset, path, conf=map_build_conf(name, map_conf), progress=update)
                 except ValueError as e:
                     fail(str(e))
     scene_map = load_map(map_files[names[0]])
@@ -90,22 +128,23 @@ def command(
     if calibrate:
         from bench.teacher_calibrate import command as calibrate_command
 
-        cache = cache or data_dir / "teacher-calibration" / f"{names[0]}-{width}x{height}-every{every}"
+        cache = cache or data_dir / "teacher-calibration" / f"{names[0]}-{width}x{height}-every{every}{tag}{qtag}"
         return calibrate_command(scene_map, map_file, scans, dataset.intrinsics, every, width, height, negatives,
-                                 cache, wrong_m, wrong_deg, plot, refresh, as_json)
+                                 cache, wrong_m, wrong_deg, plot, refresh, as_json, query_conf)
     with progress_bar(f"hloc teacher ({names[0]})", len(frames)) as update:
-        rows = measure(scene_map, frames, dataset.intrinsics, width, height, update)
+        rows = measure(scene_map, frames, dataset.intrinsics, width, height, update, conf=query_conf)
 
     with progress_bar("negatives", 3 * negatives) as update:
-        negative_rows = measure_negatives(scene_map, negative_images(negatives), dataset.intrinsics, update)
+        negative_rows = measure_negatives(scene_map, negative_images(negatives), dataset.intrinsics, update,
+                                          conf=query_conf)
     by_extractor = {names[0]: (rows, negative_rows)}
     for name in names[1:]:
         other = load_map(map_files[name])
         with progress_bar(f"hloc teacher ({name})", len(frames)) as update:
-            other_rows = measure(other, frames, dataset.intrinsics, width, height, update)
+            other_rows = measure(other, frames, dataset.intrinsics, width, height, update, conf=query_conf)
         with progress_bar(f"negatives ({name})", 3 * negatives) as update:
             by_extractor[name] = (other_rows, measure_negatives(other, negative_images(negatives),
-                                                                dataset.intrinsics, update))
+                                                                dataset.intrinsics, update, conf=query_conf))
 
     default_gate = label_quality.default_conf
     timing = {k: float(np.median([r.get(k, 0.0) for r in rows]))

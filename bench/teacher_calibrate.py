@@ -24,7 +24,8 @@ from server.teacher.label_quality import Evidence, Sample
 CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 1}
 # Wide open, but with the candidate-spread check on (never failing) so that the spread is computed.
 RECORD_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
-               "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_candidate_spread_m": 1e9}
+               "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_candidate_spread_m": 1e9,
+               "refine_required": False}
 # One score each, oriented so that higher means "more likely right"; None (not computed) scores lowest.
 SCORES = {
     "inliers": lambda e: e.num_inliers,
@@ -32,6 +33,7 @@ SCORES = {
     "-position_std_m": lambda e: None if e.position_std_m is None else -e.position_std_m,
     "-reprojection_px": lambda e: None if e.reprojection_px is None else -e.reprojection_px,
     "-candidate_spread_m": lambda e: None if e.candidate_spread_m is None else -e.candidate_spread_m,
+    "-refine_shift_m": lambda e: None if e.refine_shift_m is None else -e.refine_shift_m,
 }
 EVIDENCE_KEYS = tuple(Evidence.__dataclass_fields__)
 
@@ -66,11 +68,16 @@ def _report(progress, label: str):
 
 
 def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int, height: int,
-           negatives: int, cache_dir: Path, refresh: bool = False, progress=None) -> tuple[dict, list[dict]]:
-    """Open-gate rows per condition ({condition: rows}) and for the negatives, from the cache when it fits."""
+           negatives: int, cache_dir: Path, refresh: bool = False, progress=None,
+           conf: dict | None = None) -> tuple[dict, list[dict]]:
+    """Open-gate rows per condition ({condition: rows}) and for the negatives, from the cache when it fits
+    (``conf``: hloc query overrides, part of the cache header)."""
     from bench.teacher_measure import measure, measure_negatives, negative_images
 
+    conf = dict(conf or {})
     base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "gate": RECORD_GATE}
+    if conf:
+        base["conf"] = conf
     by_condition = {}
     for scan in scans:
         frames = scan.frames[::every]
@@ -78,13 +85,14 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
         path = cache_dir / f"{scan.name.replace('/', '_')}.json"
 
         def run(f=frames, s=scan.name):
-            return measure(scene_map, f, intrinsics, width, height, _report(progress, s), gate=RECORD_GATE)
+            return measure(scene_map, f, intrinsics, width, height, _report(progress, s), gate=RECORD_GATE,
+                           conf=conf)
 
         by_condition[f"{scan.name}: {scan.description}"] = cached_rows(path, header, run, refresh)
     header = {**base, "negatives": negatives}
     negative_rows = cached_rows(cache_dir / f"negatives-{negatives}.json", header, lambda: measure_negatives(
-        scene_map, negative_images(negatives), intrinsics, _report(progress, "negatives"), gate=RECORD_GATE),
-        refresh)
+        scene_map, negative_images(negatives), intrinsics, _report(progress, "negatives"), gate=RECORD_GATE,
+        conf=conf), refresh)
     return by_condition, negative_rows
 
 
@@ -92,7 +100,7 @@ def samples(rows: list[dict], condition: str, wrong_m: float, wrong_deg: float) 
     """Rows as fit samples: wrong = off by more than wrong_m or wrong_deg; None where no pose was found."""
     out = []
     for r in rows:
-        evidence = Evidence(**{k: r[k] for k in EVIDENCE_KEYS})
+        evidence = Evidence(**{k: r.get(k) for k in EVIDENCE_KEYS})
         if not r["found"]:
             wrong = None
         else:  # a negative's error is infinite, stored as null
@@ -201,7 +209,7 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
 
 
 SHORT = {"min_inliers": "inliers>=", "min_inlier_ratio": "ratio>=", "max_position_std_m": "std<=",
-         "max_reprojection_px": "reproj<=", "max_candidate_spread_m": "spread<="}
+         "max_reprojection_px": "reproj<=", "max_candidate_spread_m": "spread<=", "max_refine_shift_m": "shift<="}
 
 
 def short(conf: dict) -> str:
@@ -211,7 +219,7 @@ def short(conf: dict) -> str:
 
 def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int, height: int, negatives: int,
             cache_dir: Path, wrong_m: float, wrong_deg: float, plot: Path | None, refresh: bool,
-            as_json: bool) -> None:
+            as_json: bool, conf: dict | None = None) -> None:
     """`condo bench teacher --calibrate`: record (or reuse), fit, report, plot."""
     import typer
 
@@ -225,12 +233,13 @@ def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int
             update(sum(done.values()), total)
 
         by_condition, negative_rows = record(scene_map, map_file, scans, every, intrinsics, width, height,
-                                             negatives, cache_dir, refresh, progress)
+                                             negatives, cache_dir, refresh, progress, conf)
     report = calibrate(by_condition, negative_rows, wrong_m, wrong_deg)
     plot = plot or cache_dir / "teacher-gate-pr.png"
     plot_pr(report["pr"], plot, f"label gate precision / recall per condition ({Path(map_file).name}, "
                                 f"{width}x{height}, every {every}; wrong > {wrong_m:.3f} m or {wrong_deg:g}°)")
-    report = {"map": str(map_file), "resolution": [width, height], "every": every, "cache": str(cache_dir),
+    report = {"map": str(map_file), "resolution": [width, height], "every": every, "conf": conf or {},
+              "cache": str(cache_dir),
               "plot": str(plot), **report}
     if as_json:
         typer.echo(json.dumps(report, indent=2))

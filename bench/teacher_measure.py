@@ -15,7 +15,7 @@ import numpy as np
 
 DEFAULT_DATA = Path("runs/bench/data/office-loop-seed0")  # shared with `condo bench condo`
 OPEN_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
-             "min_inlier_ratio": 0.0, "max_position_std_m": None}
+             "min_inlier_ratio": 0.0, "max_position_std_m": None, "refine_required": False}
 SWEEP_MIN_INLIERS = (0, 10, 15, 20, 25, 30, 40, 60)
 SWEEP_MIN_RATIO = (0.0, 0.1, 0.2, 0.3, 0.4)
 
@@ -37,14 +37,15 @@ def one_thread() -> None:
 
 
 def measure(scene_map, frames, intrinsics, width: int, height: int, progress=None,
-            gate: dict = OPEN_GATE) -> list[dict]:
-    """Localize every frame at width x height with the gate open; one row of evidence and error each."""
+            gate: dict = OPEN_GATE, conf: dict | None = None) -> list[dict]:
+    """Localize every frame at width x height with the gate open; one row of evidence and error each.
+    ``conf``: overrides of the hloc query conf (`server.teacher.hloc.default_conf`), e.g. more keypoints."""
     import cv2
 
     from server.teacher import hloc
     from shared.geometry import position_error, rotation_error_deg
 
-    conf = {"gate": gate, "resize_max": max(width, height)}
+    conf = {"resize_max": max(width, height), **(conf or {}), "gate": gate}
     rows = []
     for n, frame in enumerate(frames):
         image = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
@@ -86,13 +87,14 @@ def negative_images(count: int, seed: int = 1000) -> list[np.ndarray]:
     return images
 
 
-def measure_negatives(scene_map, images, intrinsics, progress=None, gate: dict = OPEN_GATE) -> list[dict]:
+def measure_negatives(scene_map, images, intrinsics, progress=None, gate: dict = OPEN_GATE,
+                      conf: dict | None = None) -> list[dict]:
     """Open-gate evidence for images that must all be rejected: any pose found is wrong."""
     from server.teacher import hloc
 
     rows = []
     for n, image in enumerate(images):
-        loc = hloc.query(scene_map, image, intrinsics, {"gate": gate})
+        loc = hloc.query(scene_map, image, intrinsics, {**(conf or {}), "gate": gate})
         ev = loc.evidence
         rows.append({**{k: getattr(ev, k) for k in ev.__dataclass_fields__},
                      "error_m": float("inf") if loc.pose is not None else None, "error_deg": float("inf")})
@@ -105,7 +107,7 @@ def outcome(rows: list[dict], gate_conf: dict, wrong_m: float, wrong_deg: float)
     from server.teacher import label_quality
 
     accepted = [r for r in rows if r["error_m"] is not None and label_quality.judge(
-        label_quality.Evidence(**{k: r[k] for k in label_quality.Evidence.__dataclass_fields__}), gate_conf) is None]
+        label_quality.Evidence(**{k: r.get(k) for k in label_quality.Evidence.__dataclass_fields__}), gate_conf) is None]
     wrong = [r for r in accepted if r["error_m"] > wrong_m or r["error_deg"] > wrong_deg]
     err_m = [r["error_m"] for r in accepted]
     err_deg = [r["error_deg"] for r in accepted]

@@ -3,7 +3,8 @@
 Pipeline: RootSIFT on the query (resized to the map's resolution at most) -> VLAD top-k -> match against
 each candidate's triangulated keypoints, re-rank by match count, keep the best few -> 2D-3D
 correspondences -> ``pycolmap.estimate_and_refine_absolute_pose`` (LO-RANSAC, threshold scaled to the image
-size, seeded) -> `server.teacher.label_quality.judge`.
+size, seeded) -> [a map with a second map (`xfeat+sift`): the pose re-estimated from that map's features,
+matched near the first pose's projections, `server.teacher.refine`] -> `server.teacher.label_quality.judge`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import pycolmap
 from server.data.scans import Intrinsics
 from shared.geometry import Pose
 
-from . import features, label_quality, matching, retrieval
+from . import features, label_quality, matching, refine, retrieval
 from .scenemap import SceneMap
 
 default_conf = {
@@ -32,6 +33,7 @@ default_conf = {
                                          # keypoints halve matching time, same accuracy on office-loop
     "matching": {},              # overrides of the map's matching conf
     "gate": label_quality.default_conf,  # the label gate's thresholds
+    "refine": refine.default_conf,  # guided re-estimation from the map's second map, where it has one
 }
 
 
@@ -50,7 +52,8 @@ class Localization:
 def merge_conf(conf: dict | None) -> dict:
     conf = conf or {}
     return {**default_conf, **conf, "gate": {**label_quality.default_conf, **conf.get("gate", {})},
-            "features": {**default_conf["features"], **conf.get("features", {})}}
+            "features": {**default_conf["features"], **conf.get("features", {})},
+            "refine": {**refine.default_conf, **conf.get("refine", {})}}
 
 
 def working_image(image: np.ndarray, intrinsics: Intrinsics, resize_max: int) -> tuple[np.ndarray, Intrinsics]:
@@ -117,6 +120,48 @@ def candidate_spread(scene_map: SceneMap, query: features.Features, kept: list[n
     return spread
 
 
+def _fill(evidence: label_quality.Evidence, result: dict, keypoints: np.ndarray, points3d: np.ndarray,
+          query_ids: np.ndarray, intrinsics: Intrinsics, px: float):
+    """Evidence of a PnP result over correspondences (keypoints [m, 2], points3d [m, 3], the query keypoint of
+    each); returns (cam_from_world, covariance or None)."""
+    mask = np.asarray(result["inlier_mask"], bool)
+    # A query keypoint matched to two 3D points (two tracks of one physical point) counts once.
+    evidence.pnp_success = True
+    evidence.num_inliers = int(len(np.unique(query_ids[mask])))
+    evidence.inlier_ratio = evidence.num_inliers / max(1, len(np.unique(query_ids)))
+    cam_from_world = result["cam_from_world"]
+    covariance = np.asarray(result["covariance"]) if result.get("covariance") is not None else None
+    evidence.position_std_m = label_quality.position_std(covariance, cam_from_world.rotation.matrix())
+    evidence.reprojection_px = label_quality.reprojection_spread(keypoints[mask], points3d[mask],
+                                                                 cam_from_world.matrix(), intrinsics.K()) / px
+    return cam_from_world, covariance
+
+
+def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_world, covariance, camera,
+            intrinsics: Intrinsics, px: float, conf: dict, evidence: label_quality.Evidence):
+    """Passes of guided matching against ``scene_map.refine``, each from the pose so far; a pass with fewer than
+    ``min_inliers`` distinct inliers leaves the pose as it was. Sets ``refine_inliers`` and ``refine_shift_m``."""
+    rconf, second = conf["refine"], scene_map.refine
+    query = refine.query_features(second, image, rconf)
+    names = [scene_map.names[i] for i in ranked]
+    start = Pose.from_colmap(cam_from_world).t
+    evidence.refine_inliers = 0
+    radii = rconf["radius_px"] if isinstance(rconf["radius_px"], list | tuple) else [rconf["radius_px"]]
+    for radius in radii:
+        m = refine.guided_matches(second, query, names, cam_from_world.matrix(), intrinsics.K(), radius, rconf)
+        result = _pnp(m.keypoints, m.points3d, camera, conf, px, True) if len(m.keypoints) >= 4 else None
+        if result is None:
+            break
+        inliers = len(np.unique(m.query_ids[np.asarray(result["inlier_mask"], bool)]))
+        if inliers < rconf["min_inliers"]:
+            break
+        evidence.refine_inliers = int(inliers)
+        cam_from_world = result["cam_from_world"]
+        covariance = np.asarray(result["covariance"]) if result.get("covariance") is not None else None
+        evidence.refine_shift_m = float(np.linalg.norm(Pose.from_colmap(cam_from_world).t - start))
+    return cam_from_world, covariance
+
+
 def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
              conf: dict | None = None) -> Localization:
     conf = merge_conf(conf)
@@ -151,17 +196,13 @@ def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
     timings["pnp"] = 1e3 * (time.perf_counter() - t0)
     if result is None:
         return finish(candidates=ranked)
-    mask = np.asarray(result["inlier_mask"], bool)
-    # A query keypoint matched to two 3D points (two tracks of one physical point) counts once.
-    evidence.pnp_success = True
-    evidence.num_inliers = int(len(np.unique(pairs[mask, 0])))
-    evidence.inlier_ratio = evidence.num_inliers / max(1, len(np.unique(pairs[:, 0])))
-    cam_from_world = result["cam_from_world"]
-    covariance = np.asarray(result["covariance"]) if result.get("covariance") is not None else None
-    evidence.position_std_m = label_quality.position_std(covariance, cam_from_world.rotation.matrix())
-    evidence.reprojection_px = label_quality.reprojection_spread(
-        query.keypoints[pairs[mask, 0]], scene_map.points3d[pairs[mask, 1]], cam_from_world.matrix(),
-        intrinsics.K()) / px
+    cam_from_world, covariance = _fill(evidence, result, query.keypoints[pairs[:, 0]],
+                                       scene_map.points3d[pairs[:, 1]], pairs[:, 0], intrinsics, px)
+    if conf["refine"]["enabled"] and scene_map.refine is not None:
+        t0 = time.perf_counter()
+        cam_from_world, covariance = _refine(scene_map, image, ranked, cam_from_world, covariance, camera,
+                                             intrinsics, px, conf, evidence)
+        timings["refine"] = 1e3 * (time.perf_counter() - t0)
     pose = Pose.from_colmap(cam_from_world)
     if conf["gate"]["max_candidate_spread_m"] is not None:
         t0 = time.perf_counter()

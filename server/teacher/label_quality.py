@@ -21,6 +21,8 @@ default_conf = {
     "max_position_std_m": None,   # from the PnP covariance; None: not checked ("uncertain_pose")
     "max_reprojection_px": None,  # p90 inlier reprojection error, px per 320 px ("loose_fit")
     "max_candidate_spread_m": None,  # disagreement of the per-candidate PnP poses ("candidates_disagree")
+    "refine_required": True,      # a map with a second map: its refinement must succeed ("refinement_failed")
+    "max_refine_shift_m": None,   # the refinement moved the pose farther ("refinement_disagrees")
 }
 
 @dataclass
@@ -36,6 +38,9 @@ class Evidence:
     position_std_m: float | None = None
     reprojection_px: float | None = None     # p90 reprojection error of the inliers, px per 320 px
     candidate_spread_m: float | None = None  # largest distance of a single-candidate pose from the pose
+    refine_inliers: int | None = None        # distinct inliers of the last guided pass (None: no second map)
+    refine_shift_m: float | None = None      # distance between the first-pass and the refined pose (None: no
+                                             # pass reached the refinement's min_inliers)
 
 
 def position_std(covariance: np.ndarray | None, cam_from_world_rotation: np.ndarray) -> float | None:
@@ -86,6 +91,11 @@ def judge(evidence: Evidence, conf: dict | None = None) -> str | None:
     limit = conf["max_candidate_spread_m"]
     if limit is not None and evidence.candidate_spread_m is not None and evidence.candidate_spread_m > limit:
         return "candidates_disagree"
+    if evidence.refine_inliers is not None and evidence.refine_shift_m is None and conf["refine_required"]:
+        return "refinement_failed"
+    limit = conf["max_refine_shift_m"]
+    if limit is not None and evidence.refine_shift_m is not None and evidence.refine_shift_m > limit:
+        return "refinement_disagrees"
     return None
 
 
@@ -97,9 +107,10 @@ default_grid = {
     "max_position_std_m": (None, 0.5, 0.3, 0.2, 0.15, 0.1, 0.07, 0.05, 0.03, 0.02),
     "max_reprojection_px": (None, 3.0, 2.5, 2.0, 1.5, 1.0),
     "max_candidate_spread_m": (None, 2.0, 1.0, 0.5, 0.3, 0.2, 0.1),
+    "max_refine_shift_m": (None, 0.5, 0.3, 0.2, 0.1, 0.05),  # fitted only where samples were refined
 }
 OPEN = {"min_inliers": 0, "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_reprojection_px": None,
-        "max_candidate_spread_m": None}
+        "max_candidate_spread_m": None, "max_refine_shift_m": None}
 
 
 @dataclass
@@ -124,6 +135,8 @@ def fit(samples: list[Sample], max_wrong_rate: float = 0.01, grid: dict | None =
     from itertools import product
 
     grid = {**default_grid, **(grid or {})}
+    if all(s.evidence.refine_shift_m is None for s in samples):  # not refined: the check can only reject
+        grid["max_refine_shift_m"] = (None,)
     base = {**default_conf, **(base or {})}
     names = list(grid)
     conditions = sorted({s.condition for s in samples})

@@ -47,6 +47,10 @@ FEATURES = {
     # XFeat descriptors are not SIFT's: no ratio test (a learned descriptor's second neighbour says little);
     # mutual NN with upstream's cosine floor 0.82 instead (its `match(min_cossim=0.82)`)
     "xfeat": {"features": {"extractor": "xfeat"}, "matching": {"ratio": None, "min_similarity": 0.82}},
+    # XFeat finds the pose (robust at night), a SIFT map of the same frames, stored in the same file, refines
+    # it (sub-pixel keypoints matched near the XFeat pose's projections; `server.teacher.refine`)
+    "xfeat+sift": {"features": {"extractor": "xfeat"}, "matching": {"ratio": None, "min_similarity": 0.82},
+                   "refine_features": "sift"},
 }
 
 
@@ -62,7 +66,7 @@ def _merge(conf: dict | None) -> dict:
         preset = feature_conf(conf["features"])
         conf = {**conf, "features": {}}
         for key, value in preset.items():
-            conf[key] = {**value, **conf.get(key, {})}
+            conf[key] = {**value, **conf.get(key, {})} if isinstance(value, dict) else conf.get(key, value)
     merged = {**default_conf, **conf}
     for key in ("features", "pairs", "matching", "retrieval"):
         merged[key] = {**default_conf[key], **conf.get(key, {})}
@@ -191,6 +195,13 @@ def build_scene_map(frames: list[Frame], intrinsics: Intrinsics, scene: str, con
 
     keep = point_of >= 0
     kept_counts = [int(keep[offsets[i]: offsets[i + 1]].sum()) for i in range(len(frames))]
+    refine = None
+    if conf.get("refine_features"):
+        def second(done, total, info):
+            progress(done, total, {**info, "stage": f"refine map: {info.get('stage', '')}"})
+
+        refine = build_scene_map(frames, intrinsics, scene, {"features": conf["refine_features"],
+                                                             "seed": conf["seed"]}, second if progress else None)
     return SceneMap(
         scene=scene,
         intrinsics=Intrinsics(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
@@ -204,4 +215,5 @@ def build_scene_map(frames: list[Frame], intrinsics: Intrinsics, scene: str, con
         codebook=codebook,
         global_descriptors=global_descriptors,
         conf=conf,
+        refine=refine,
     )

@@ -39,6 +39,7 @@ class SceneMap:
     codebook: np.ndarray             # [K, 128] float32 VLAD words
     global_descriptors: np.ndarray   # [M, D] float32 VLAD of every map image
     conf: dict = field(default_factory=dict)
+    refine: SceneMap | None = None   # a second map of the same frames with other features (hloc "refine")
 
     @property
     def num_images(self) -> int:
@@ -54,21 +55,32 @@ class SceneMap:
                 "mean_track_length": float(np.mean(track_lengths)) if len(self.points3d) else 0.0}
 
 
+ARRAYS = ("keypoints", "descriptors", "point_ids", "image_offsets", "points3d", "codebook", "global_descriptors")
+
+
+def _header(scene_map: SceneMap) -> dict:
+    return {"scene": scene_map.scene, "intrinsics": scene_map.intrinsics.to_dict(), "names": scene_map.names,
+            "conf": scene_map.conf, "stats": scene_map.stats()}
+
+
+def _arrays(scene_map: SceneMap, prefix: str = "") -> dict:
+    return {prefix + "poses": np.stack([p.to_vector() for p in scene_map.poses]),
+            **{prefix + k: getattr(scene_map, k) for k in ARRAYS}}
+
+
 def save_map(scene_map: SceneMap, path: Path) -> Path:
-    """Write atomically (temporary file, then rename), so a crash never leaves half a map."""
+    """Write atomically (temporary file, then rename), so a crash never leaves half a map. A refinement map
+    (``scene_map.refine``) goes into the same file, its arrays prefixed ``refine.``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    header = {"format": MAP_FORMAT, "version": MAP_VERSION, "scene": scene_map.scene,
-              "intrinsics": scene_map.intrinsics.to_dict(), "names": scene_map.names,
-              "conf": scene_map.conf, "stats": scene_map.stats()}
-    poses = np.stack([p.to_vector() for p in scene_map.poses])
+    header = {"format": MAP_FORMAT, "version": MAP_VERSION, **_header(scene_map)}
+    arrays = _arrays(scene_map)
+    if scene_map.refine is not None:
+        header["refine"] = _header(scene_map.refine)
+        arrays.update(_arrays(scene_map.refine, "refine."))
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        np.savez_compressed(f, header=np.array(json.dumps(header)), poses=poses,
-                            keypoints=scene_map.keypoints, descriptors=scene_map.descriptors,
-                            point_ids=scene_map.point_ids, image_offsets=scene_map.image_offsets,
-                            points3d=scene_map.points3d, codebook=scene_map.codebook,
-                            global_descriptors=scene_map.global_descriptors)
+        np.savez_compressed(f, header=np.array(json.dumps(header)), **arrays)
     os.replace(tmp, path)
     return path
 
@@ -90,16 +102,21 @@ def read_header(path: Path) -> dict:
     return header
 
 
+def _scene_map(header: dict, arrays: dict, prefix: str = "") -> SceneMap:
+    return SceneMap(
+        scene=header["scene"], intrinsics=Intrinsics(**header["intrinsics"]), names=list(header["names"]),
+        poses=[Pose.from_vector(v) for v in arrays[prefix + "poses"]], conf=header["conf"],
+        **{k: arrays[prefix + k] for k in ARRAYS})
+
+
 def load_map(path: Path) -> SceneMap:
     header = read_header(path)
     with np.load(path, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files if k != "header"}
-    return SceneMap(
-        scene=header["scene"], intrinsics=Intrinsics(**header["intrinsics"]), names=list(header["names"]),
-        poses=[Pose.from_vector(v) for v in arrays["poses"]], keypoints=arrays["keypoints"],
-        descriptors=arrays["descriptors"], point_ids=arrays["point_ids"],
-        image_offsets=arrays["image_offsets"], points3d=arrays["points3d"], codebook=arrays["codebook"],
-        global_descriptors=arrays["global_descriptors"], conf=header["conf"])
+    scene_map = _scene_map(header, arrays)
+    if "refine" in header:
+        scene_map.refine = _scene_map(header["refine"], arrays, "refine.")
+    return scene_map
 
 
 def export_colmap(scene_map: SceneMap, out_dir: Path) -> Path:

@@ -1,0 +1,116 @@
+"""The XFeat + SIFT teacher (issue 15): XFeat finds the pose at night, a SIFT map stored in the same file refines
+it by guided matching; the map file carries both; a night frame of smoke is labelled right and more precisely
+than by XFeat alone; images of other places and noise are still refused; results are deterministic."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_hloc import _other_block_image, _room_image, read
+from typer.testing import CliRunner
+
+from condo.cli import app
+from server.teacher import load_teacher, refine
+from server.teacher.label_quality import Evidence, judge
+from server.teacher.scenemap import load_map, save_map
+from shared.geometry import position_error, rotation_error_deg
+
+
+@pytest.fixture(scope="module")
+def combined_map(smoke_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("xfeat-sift-map") / "smoke-xfeat-sift.npz"
+    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
+                                      "--features", "xfeat+sift"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def night(smoke):
+    scan = next(s for s in smoke.by_role("inference") if s.conditions["time"] == "night")
+    return scan.frames[::4]
+
+
+def test_the_map_file_carries_a_sift_map_of_the_same_frames(combined_map, tmp_path):
+    scene_map = load_map(combined_map)
+    assert scene_map.conf["features"]["extractor"] == "xfeat" and scene_map.descriptors.shape[1] == 64
+    second = scene_map.refine
+    assert second is not None and second.refine is None
+    assert second.conf["features"]["extractor"] == "sift" and second.descriptors.shape[1] == 128
+    assert second.names == scene_map.names and len(second.points3d) > 0
+    again = load_map(save_map(scene_map, tmp_path / "copy.npz"))
+    assert np.array_equal(again.refine.points3d, second.points3d)
+    assert np.array_equal(again.refine.descriptors, second.descriptors) and again.refine.conf == second.conf
+
+
+def test_guided_matches_around_the_true_pose_reproject_onto_their_keypoints(combined_map, smoke, heldout_frames):
+    scene_map = load_map(combined_map)
+    frame = heldout_frames[3]
+    nearest = int(np.argmin([np.linalg.norm(p.t - frame.pose.t) for p in scene_map.poses]))
+    query = refine.query_features(scene_map.refine, read(frame), refine.default_conf)
+    K, cam_from_world = smoke.intrinsics.K(), frame.pose.world_to_cam_matrix()
+    m = refine.guided_matches(scene_map.refine, query, [scene_map.names[nearest]], cam_from_world, K, 4.0,
+                              refine.default_conf)
+    assert len(m.keypoints) >= 30
+    assert len(np.unique(m.query_ids)) == len(m.query_ids)  # one match per query keypoint
+    cam = m.points3d @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+    uv = cam[:, :2] @ K[:2, :2].T / cam[:, 2:] + K[:2, 2]
+    assert np.median(np.linalg.norm(uv - m.keypoints, axis=1)) < 1.0
+
+
+def test_night_frames_are_labelled_and_refined_beyond_xfeat_alone(combined_map, smoke, night):
+    refined = load_teacher("hloc", map_path=combined_map)
+    alone = load_teacher("hloc", map_path=combined_map, conf={"refine": {"enabled": False}})
+    wrong_m = 0.005 * smoke.scene_extent_m[night[0].scene]
+    errors, errors_alone = [], []
+    for frame in night:
+        result = refined.label(read(frame), smoke.intrinsics, frame)
+        if result.accepted:
+            errors.append(position_error(result.pose, frame.pose))
+            assert rotation_error_deg(result.pose, frame.pose) < 2.0
+        first = alone.label(read(frame), smoke.intrinsics, frame)
+        if first.accepted:
+            errors_alone.append(position_error(first.pose, frame.pose))
+    assert len(errors) >= len(night) - 1, errors
+    assert np.median(errors) < wrong_m and np.median(errors) < np.median(errors_alone), (errors, errors_alone)
+
+
+def test_a_night_frame_is_labelled_right_and_rejected_by_no_check(combined_map, smoke, night):
+    teacher = load_teacher("hloc", map_path=combined_map)
+    frame = night[2]
+    result = teacher.label(read(frame), smoke.intrinsics, frame)
+    assert result.accepted and result.reason is None and result.covariance is not None
+    assert position_error(result.pose, frame.pose) < 0.005 * smoke.scene_extent_m[frame.scene]
+    assert rotation_error_deg(result.pose, frame.pose) < 2.0
+
+
+@pytest.mark.parametrize("make_image", [
+    lambda: np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8),
+    _room_image,
+    _other_block_image,
+], ids=["random-noise", "indoor-room", "other-city-block"])
+def test_images_of_other_places_are_rejected(combined_map, smoke, make_image):
+    result = load_teacher("hloc", map_path=combined_map).label(make_image(), smoke.intrinsics)
+    assert not result.accepted and result.pose is None and result.reason is not None
+
+
+def test_results_are_deterministic(combined_map, smoke, night):
+    image = read(night[1])
+    first = load_teacher("hloc", map_path=combined_map).label(image, smoke.intrinsics)
+    second = load_teacher("hloc", map_path=combined_map).label(image, smoke.intrinsics)
+    assert first.accepted and second.accepted
+    assert np.array_equal(first.pose.to_vector(), second.pose.to_vector())
+    assert first.covariance == second.covariance
+
+
+def test_a_failed_refinement_is_rejected_and_the_first_pass_evidence_is_gated():
+    found = dict(num_keypoints=500, best_retrieval_matches=80, num_matches=150, pnp_success=True, num_inliers=60,
+                 inlier_ratio=0.5)
+    assert judge(Evidence(**found, refine_inliers=40, refine_shift_m=0.05)) is None
+    assert judge(Evidence(**found, refine_inliers=3, refine_shift_m=None)) == "refinement_failed"
+    assert judge(Evidence(**found, refine_inliers=3), {"refine_required": False}) is None
+    assert judge(Evidence(**found, refine_inliers=40, refine_shift_m=0.4), {"max_refine_shift_m": 0.3}) \
+        == "refinement_disagrees"
+    # many guided "inliers" do not rescue a first pass that found too few
+    assert judge(Evidence(**{**found, "num_inliers": 12}, refine_inliers=51, refine_shift_m=0.02)) \
+        == "too_few_inliers"
