@@ -64,9 +64,12 @@ def command(
                                                      "if missing)"),
     resolution: str = typer.Option("320x240", help="query size WIDTHxHEIGHT"),
     every: int = typer.Option(1, help="use every n-th inference frame (faster, coarser)"),
+    start: int = typer.Option(0, "--start", help="first inference frame used (with --every 6, --start 3 takes "
+                              "frames disjoint from --start 0's)"),
     negatives: int = typer.Option(20, help="images per kind not in the map (other block, room, noise)"),
-    features: str = typer.Option("sift,xfeat", "--features", help="extractors compared (comma-separated); the "
-                                 "first one's map is --map and gives the detailed report"),
+    features: str = typer.Option("xfeat+sift,sift", "--features", help="extractors compared (comma-separated: "
+                                 "sift, xfeat, xfeat+sift); the first one's map is --map and gives the detailed "
+                                 "report"),
     as_json: bool = typer.Option(False, "--json"),
     calibrate: bool = typer.Option(False, "--calibrate", help="instead: fit the gate on all conditions but one, "
                                    "report on that one, and plot precision/recall per condition (first extractor)"),
@@ -95,6 +98,8 @@ def command(
         fail(f"--resolution {resolution!r} is not WIDTHxHEIGHT")
     if every < 1:
         fail("--every must be at least 1")
+    if start < 0:
+        fail("--start must be at least 0")
     if not (data_dir / "condo.json").is_file() and data_dir == DEFAULT_DATA:
         from server.data.synth import generate
 
@@ -121,16 +126,17 @@ def command(
     map_file = map_files[names[0]]
     scene = scene_map.scene
     scans = dataset.by_role("inference", scene)
-    frames = [f for s in scans for f in s.frames[::every]]
+    frames = [f for s in scans for f in s.frames[start::every]]
     if not frames:
         fail(f"{data_dir}: no inference frames of scene {scene!r}")
     wrong_m, wrong_deg = 0.005 * dataset.scene_extent_m[scene], 2.0
     if calibrate:
         from bench.teacher_calibrate import command as calibrate_command
 
-        cache = cache or data_dir / "teacher-calibration" / f"{names[0]}-{width}x{height}-every{every}{tag}{qtag}"
+        cache = cache or data_dir / "teacher-calibration" / (
+            f"{names[0]}-{width}x{height}-every{every}" + (f"-start{start}" if start else "") + tag + qtag)
         return calibrate_command(scene_map, map_file, scans, dataset.intrinsics, every, width, height, negatives,
-                                 cache, wrong_m, wrong_deg, plot, refresh, as_json, query_conf)
+                                 cache, wrong_m, wrong_deg, plot, refresh, as_json, query_conf, start)
     with progress_bar(f"hloc teacher ({names[0]})", len(frames)) as update:
         rows = measure(scene_map, frames, dataset.intrinsics, width, height, update, conf=query_conf)
 
@@ -148,7 +154,7 @@ def command(
 
     default_gate = label_quality.default_conf
     timing = {k: float(np.median([r.get(k, 0.0) for r in rows]))
-              for k in ("cpu_ms", "wall_ms", "features", "retrieval", "matching", "pnp")}
+              for k in ("cpu_ms", "wall_ms", "features", "retrieval", "matching", "pnp", "refine")}
     timing["p90_cpu_ms"] = float(np.percentile([r["cpu_ms"] for r in rows], 90))
     report = {
         "resolution": [width, height], "map": str(map_file), "wrong_threshold_m": wrong_m,
@@ -174,7 +180,7 @@ def command(
         "by_extractor": {name: {
             "map": str(map_files[name]),
             "median_ms_per_query": {k: float(np.median([r.get(k, 0.0) for r in r_rows]))
-                                    for k in ("cpu_ms", "features", "retrieval", "matching", "pnp")},
+                                    for k in ("cpu_ms", "features", "retrieval", "matching", "pnp", "refine")},
             "all": outcome(r_rows, default_gate, wrong_m, wrong_deg),
             "per_condition": {f"{s.name}: {s.description}": outcome([r for r in r_rows if r["scan"] == s.name],
                                                                     default_gate, wrong_m, wrong_deg)
@@ -208,7 +214,7 @@ def command(
     for name, block in report["by_extractor"].items():
         ms = block["median_ms_per_query"]
         console.print(table(f"{name}: {ms['cpu_ms']:.1f} ms CPU / query (features {ms['features']:.1f}, "
-                            f"matching {ms['matching']:.1f}, PnP {ms['pnp']:.1f})",
+                            f"matching {ms['matching']:.1f}, PnP {ms['pnp']:.1f}, refinement {ms['refine']:.1f})",
                             {**block["per_condition"], "all": block["all"], "negatives": block["negatives"]}))
     console.print(table("gate sweep: min_inliers", report["sweep_min_inliers"]))
     console.print(table("gate sweep: min_inlier_ratio", report["sweep_min_inlier_ratio"]))

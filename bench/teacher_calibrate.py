@@ -69,7 +69,7 @@ def _report(progress, label: str):
 
 def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int, height: int,
            negatives: int, cache_dir: Path, refresh: bool = False, progress=None,
-           conf: dict | None = None) -> tuple[dict, list[dict]]:
+           conf: dict | None = None, start: int = 0) -> tuple[dict, list[dict]]:
     """Open-gate rows per condition ({condition: rows}) and for the negatives, from the cache when it fits
     (``conf``: hloc query overrides, part of the cache header)."""
     from bench.teacher_measure import measure, measure_negatives, negative_images
@@ -80,7 +80,7 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
         base["conf"] = conf
     by_condition = {}
     for scan in scans:
-        frames = scan.frames[::every]
+        frames = scan.frames[start::every]
         header = {**base, "scan": scan.name, "frames": [f.index for f in frames]}
         path = cache_dir / f"{scan.name.replace('/', '_')}.json"
 
@@ -219,13 +219,13 @@ def short(conf: dict) -> str:
 
 def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int, height: int, negatives: int,
             cache_dir: Path, wrong_m: float, wrong_deg: float, plot: Path | None, refresh: bool,
-            as_json: bool, conf: dict | None = None) -> None:
+            as_json: bool, conf: dict | None = None, start: int = 0) -> None:
     """`condo bench teacher --calibrate`: record (or reuse), fit, report, plot."""
     import typer
 
     from condo.progress import console, progress_bar
 
-    total = sum(len(s.frames[::every]) for s in scans) + 3 * negatives
+    total = sum(len(s.frames[start::every]) for s in scans) + 3 * negatives
     done = {}
     with progress_bar("gate evidence (cached per condition)", total) as update:
         def progress(label: str, n: int, _total: int) -> None:
@@ -233,12 +233,13 @@ def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int
             update(sum(done.values()), total)
 
         by_condition, negative_rows = record(scene_map, map_file, scans, every, intrinsics, width, height,
-                                             negatives, cache_dir, refresh, progress, conf)
+                                             negatives, cache_dir, refresh, progress, conf, start)
     report = calibrate(by_condition, negative_rows, wrong_m, wrong_deg)
     plot = plot or cache_dir / "teacher-gate-pr.png"
     plot_pr(report["pr"], plot, f"label gate precision / recall per condition ({Path(map_file).name}, "
                                 f"{width}x{height}, every {every}; wrong > {wrong_m:.3f} m or {wrong_deg:g}°)")
-    report = {"map": str(map_file), "resolution": [width, height], "every": every, "conf": conf or {},
+    report = {"map": str(map_file), "resolution": [width, height], "every": every, "start": start,
+              "conf": conf or {},
               "cache": str(cache_dir),
               "plot": str(plot), **report}
     if as_json:

@@ -106,8 +106,9 @@ def measure_negatives(scene_map, images, intrinsics, progress=None, gate: dict =
 def outcome(rows: list[dict], gate_conf: dict, wrong_m: float, wrong_deg: float) -> dict:
     from server.teacher import label_quality
 
+    keys = label_quality.Evidence.__dataclass_fields__
     accepted = [r for r in rows if r["error_m"] is not None and label_quality.judge(
-        label_quality.Evidence(**{k: r.get(k) for k in label_quality.Evidence.__dataclass_fields__}), gate_conf) is None]
+        label_quality.Evidence(**{k: r.get(k) for k in keys}), gate_conf) is None]
     wrong = [r for r in accepted if r["error_m"] > wrong_m or r["error_deg"] > wrong_deg]
     err_m = [r["error_m"] for r in accepted]
     err_deg = [r["error_deg"] for r in accepted]

@@ -29,12 +29,15 @@ default_conf = {
     "ransac_max_px": 3.0,        # PnP inlier threshold, px per 320 px of image width
     "resize_max": None,          # working size (longest side); None: the map images' longest side
     "seed": 0,
-    "features": {"max_keypoints": 512},  # query overrides of the map's feature conf: 512 strongest
-                                         # keypoints halve matching time, same accuracy on office-loop
+    "features": {},              # overrides of the query's feature conf: the map's features conf, then its
+                                 # "query_features" (default QUERY_FEATURES), then these
     "matching": {},              # overrides of the map's matching conf
     "gate": label_quality.default_conf,  # the label gate's thresholds
     "refine": refine.default_conf,  # guided re-estimation from the map's second map, where it has one
 }
+# Queries of a map that does not say otherwise (maps before "query_features"): the 512 strongest keypoints halve
+# SIFT's matching time with the same accuracy on office-loop.
+QUERY_FEATURES = {"max_keypoints": 512}
 
 
 @dataclass
@@ -52,7 +55,7 @@ class Localization:
 def merge_conf(conf: dict | None) -> dict:
     conf = conf or {}
     return {**default_conf, **conf, "gate": {**label_quality.default_conf, **conf.get("gate", {})},
-            "features": {**default_conf["features"], **conf.get("features", {})},
+            "features": dict(conf.get("features", {})),
             "refine": {**refine.default_conf, **conf.get("refine", {})}}
 
 
@@ -171,7 +174,8 @@ def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
     image, intrinsics = working_image(image_bgr, intrinsics, resize_max)
 
     t0 = time.perf_counter()
-    query = features.extract(image, {**scene_map.conf.get("features", {}), **conf["features"]})
+    query = features.extract(image, {**scene_map.conf.get("features", {}),
+                                     **scene_map.conf.get("query_features", QUERY_FEATURES), **conf["features"]})
     timings["features"] = 1e3 * (time.perf_counter() - t0)
     evidence.num_keypoints = len(query)
 

@@ -38,7 +38,8 @@ class Evidence:
     position_std_m: float | None = None
     reprojection_px: float | None = None     # p90 reprojection error of the inliers, px per 320 px
     candidate_spread_m: float | None = None  # largest distance of a single-candidate pose from the pose
-    refine_inliers: int | None = None        # distinct inliers of the last guided pass (None: no second map)
+    refine_inliers: int | None = None        # distinct inliers of the last guided pass that reached the
+                                             # refinement's min_inliers (0: none did; None: no second map)
     refine_shift_m: float | None = None      # distance between the first-pass and the refined pose (None: no
                                              # pass reached the refinement's min_inliers)
 

@@ -28,6 +28,8 @@ logger = logging.getLogger(__name__)
 
 default_conf = {
     "features": features.default_conf,
+    "query_features": {"max_keypoints": 512},  # how queries of this map are described (over "features"); SIFT:
+                                               # 512 strongest halve matching time, same accuracy on office-loop
     "pairs": pairs.default_conf,
     "matching": matching.default_conf,
     "retrieval": retrieval.default_conf,
@@ -49,8 +51,9 @@ FEATURES = {
     "xfeat": {"features": {"extractor": "xfeat"}, "matching": {"ratio": None, "min_similarity": 0.82}},
     # XFeat finds the pose (robust at night), a SIFT map of the same frames, stored in the same file, refines
     # it (sub-pixel keypoints matched near the XFeat pose's projections; `server.teacher.refine`)
+    # and 1024 XFeat query keypoints: a closer first pose (office-loop night accepted 72 -> 92 %, docs/teacher.md)
     "xfeat+sift": {"features": {"extractor": "xfeat"}, "matching": {"ratio": None, "min_similarity": 0.82},
-                   "refine_features": "sift"},
+                   "query_features": {"max_keypoints": 1024}, "refine_features": "sift"},
 }
 
 
@@ -68,7 +71,7 @@ def _merge(conf: dict | None) -> dict:
         for key, value in preset.items():
             conf[key] = {**value, **conf.get(key, {})} if isinstance(value, dict) else conf.get(key, value)
     merged = {**default_conf, **conf}
-    for key in ("features", "pairs", "matching", "retrieval"):
+    for key in ("features", "query_features", "pairs", "matching", "retrieval"):
         merged[key] = {**default_conf[key], **conf.get(key, {})}
     return merged
 

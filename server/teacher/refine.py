@@ -23,10 +23,11 @@ from . import features
 from .scenemap import SceneMap
 
 default_conf = {
-    "enabled": True,         # refine when the map carries a second map (`condo teacher build-map --features xfeat+sift`)
-    "num_candidates": 3,     # the first pass's best re-ranked map images whose 3D points are projected
-    "radius_px": (8.0, 4.0),  # search radius around each projection per pass, px per 320 px of image width:
-                              # the second pass starts from the first pass's refined pose
+    "enabled": True,         # refine when the map carries a second map (`build-map --features xfeat+sift`)
+    "num_candidates": 5,     # the first pass's best re-ranked map images whose 3D points are projected
+    "radius_px": (8.0, 4.0, 2.0),  # search radius around each projection per pass, px per 320 px of image
+                             # width; each pass starts from the pose of the one before. Office-loop: 3 passes
+                             # and 5 candidates vs 1 pass (8 px), 3 candidates: wrong-accepted day + snow 2 -> 0
     "ratio": 0.9,            # Lowe's ratio between the two most similar distinct 3D points in the radius
     "min_inliers": 12,       # fewer (in a pass): the pose so far stays; none passed: ``refine_shift_m`` None
     "max_keypoints": 1024,   # query keypoints of the second map's extractor
@@ -90,6 +91,8 @@ def guided_matches(second: SceneMap, query: features.Features, candidate_names: 
     d_second = np.sqrt(np.maximum(2 - 2 * s_second, 0))
     keep = d_best < conf["ratio"] * d_second
     qi, pid, sim = qi[starts][keep], pid[starts][keep], s_best[keep]
+    if len(qi) == 0:
+        return empty
     # one query keypoint per 3D point: the most similar (ties: lowest keypoint index)
     order = np.lexsort((qi, -sim, pid))
     qi, pid = qi[order], pid[order]

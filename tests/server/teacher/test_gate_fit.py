@@ -8,7 +8,7 @@ from server.teacher.label_quality import Evidence, Sample
 
 # Only min_inliers and max_position_std_m are fitted here; the other thresholds stay off.
 GRID = {"min_inliers": (10, 20, 30, 40), "min_inlier_ratio": (0.0,), "max_position_std_m": (None, 0.1, 0.05),
-        "max_reprojection_px": (None,), "max_candidate_spread_m": (None,)}
+        "max_reprojection_px": (None,), "max_candidate_spread_m": (None,), "max_refine_shift_m": (None,)}
 
 
 def sample(condition: str, inliers: int, wrong: bool | None, std: float = 0.01) -> Sample:
@@ -32,7 +32,8 @@ def test_a_second_evidence_is_used_when_it_rescues_more_right_poses():
     night = [sample("night", n, False) for n in (12, 15, 25)] + [sample("night", 50, True, std=0.3)]
     fitted = label_quality.fit(night, 0.01, GRID)
     assert fitted["conf"] == {"min_inliers": 10, "min_inlier_ratio": 0.0, "max_position_std_m": 0.1,
-                              "max_reprojection_px": None, "max_candidate_spread_m": None}
+                              "max_reprojection_px": None, "max_candidate_spread_m": None,
+                              "max_refine_shift_m": None}
 
 
 def test_negatives_must_all_be_rejected_even_among_many_right_poses():
