@@ -165,3 +165,22 @@ def test_cli_bad_input_exits_2_with_a_message(args, message, smoke_map):
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 2
     assert message in result.output
+
+
+def test_queries_take_the_maps_query_features_and_older_maps_keep_512(smoke_map, smoke):
+    from server.teacher import hloc as hloc_pipeline
+
+    scene_map = load_map(smoke_map)
+    assert scene_map.conf["query_features"] == {"max_keypoints": 512}
+    image = read(smoke.by_role("inference")[0].frames[10])
+
+    def keypoints(conf=None) -> int:
+        return hloc_pipeline.query(scene_map, image, smoke.intrinsics, conf).evidence.num_keypoints
+
+    default = keypoints()
+    assert 250 < default <= 512
+    scene_map.conf = {k: v for k, v in scene_map.conf.items() if k != "query_features"}  # a map from before
+    assert keypoints() == default
+    scene_map.conf["query_features"] = {"max_keypoints": 200}
+    assert keypoints() == 200
+    assert keypoints({"features": {"max_keypoints": 250}}) == 250  # the query conf overrides the map
