@@ -8,6 +8,7 @@ accepted / wrong-accepted rates move with the thresholds: the measurements behin
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -26,15 +27,49 @@ from bench.teacher_measure import (
 )
 
 
+def json_option(flag: str, text: str | None) -> dict:
+    """A JSON object given on the command line ({} when absent); anything else is a CLI error."""
+    from condo.errors import fail
+
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except ValueError as e:
+        fail(f"{flag}: not JSON ({e})")
+    if not isinstance(value, dict):
+        fail(f"{flag}: expected a JSON object, got {text!r}")
+    return value
+
+
+def digest_tag(conf: dict) -> str:
+    """'' for no overrides, else '-' and 8 hex digits of their JSON: names a map or cache per conf."""
+    return "" if not conf else "-" + hashlib.sha256(json.dumps(conf, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def map_build_conf(name: str, overrides: dict) -> dict:
+    """The build conf of extractor ``name`` (`server.teacher.mapping.FEATURES`) with ``overrides`` merged per
+    section, e.g. ``{"features": {"max_keypoints": 2048}}``."""
+    from server.teacher.mapping import feature_conf
+
+    conf = {k: dict(v) if isinstance(v, dict) else v for k, v in feature_conf(name).items()}
+    for key, value in overrides.items():
+        conf[key] = {**conf.get(key, {}), **value} if isinstance(value, dict) else value
+    return conf
+
+
 def command(
     data_dir: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset; office-loop is generated if missing"),
     map_file: Path = typer.Option(None, "--map", help="teacher map (default: DATA/teacher-map.npz, built "
                                                      "if missing)"),
     resolution: str = typer.Option("320x240", help="query size WIDTHxHEIGHT"),
     every: int = typer.Option(1, help="use every n-th inference frame (faster, coarser)"),
+    start: int = typer.Option(0, "--start", help="first inference frame used (with --every 6, --start 3 takes "
+                              "frames disjoint from --start 0's)"),
     negatives: int = typer.Option(20, help="images per kind not in the map (other block, room, noise)"),
-    features: str = typer.Option("sift,xfeat", "--features", help="extractors compared (comma-separated); the "
-                                 "first one's map is --map and gives the detailed report"),
+    features: str = typer.Option("xfeat+sift,sift", "--features", help="extractors compared (comma-separated: "
+                                 "sift, xfeat, xfeat+sift); the first one's map is --map and gives the detailed "
+                                 "report"),
     as_json: bool = typer.Option(False, "--json"),
     calibrate: bool = typer.Option(False, "--calibrate", help="instead: fit the gate on all conditions but one, "
                                    "report on that one, and plot precision/recall per condition (first extractor)"),
@@ -43,6 +78,10 @@ def command(
     cache: Path = typer.Option(None, "--cache", help="with --calibrate: where the evidence is cached, one JSON "
                                "per condition (default: DATA/teacher-calibration/EXTRACTOR-WxH-everyN)"),
     refresh: bool = typer.Option(False, "--refresh", help="with --calibrate: re-measure, ignoring the cache"),
+    query_conf: str = typer.Option(None, "--conf", help="JSON overrides of the hloc query conf, e.g. "
+                                   "'{\"features\": {\"max_keypoints\": 1024}}' (the gate stays open)"),
+    map_conf: str = typer.Option(None, "--map-conf", help="JSON overrides of the map build conf; the default map "
+                                 "file's name then carries a digest of it"),
 ) -> None:
     """ms/query on 1 core and accepted / wrong-accepted rate per condition, plus the gate sweep."""
     from condo.errors import fail
@@ -59,6 +98,8 @@ def command(
         fail(f"--resolution {resolution!r} is not WIDTHxHEIGHT")
     if every < 1:
         fail("--every must be at least 1")
+    if start < 0:
+        fail("--start must be at least 0")
     if not (data_dir / "condo.json").is_file() and data_dir == DEFAULT_DATA:
         from server.data.synth import generate
 
@@ -70,46 +111,50 @@ def command(
         fail("--features names no extractor")
     if calibrate:
         names = names[:1]
+    query_conf, map_conf = json_option("--conf", query_conf), json_option("--map-conf", map_conf)
+    tag, qtag = digest_tag(map_conf), digest_tag(query_conf)
     map_files = {n: (map_file if k == 0 and map_file else data_dir / (
-        "teacher-map.npz" if n == "sift" else f"teacher-map-{n}.npz")) for k, n in enumerate(names)}
+        f"teacher-map{tag}.npz" if n == "sift" else f"teacher-map-{n}{tag}.npz")) for k, n in enumerate(names)}
     for name, path in map_files.items():
         if not path.is_file():
             with progress_bar(f"build {name} map", None) as update:
                 try:
-                    build_map(dataset, path, conf={"features": name}, progress=update)
+                    build_map(dataset, path, conf=map_build_conf(name, map_conf), progress=update)
                 except ValueError as e:
                     fail(str(e))
     scene_map = load_map(map_files[names[0]])
     map_file = map_files[names[0]]
     scene = scene_map.scene
     scans = dataset.by_role("inference", scene)
-    frames = [f for s in scans for f in s.frames[::every]]
+    frames = [f for s in scans for f in s.frames[start::every]]
     if not frames:
         fail(f"{data_dir}: no inference frames of scene {scene!r}")
     wrong_m, wrong_deg = 0.005 * dataset.scene_extent_m[scene], 2.0
     if calibrate:
         from bench.teacher_calibrate import command as calibrate_command
 
-        cache = cache or data_dir / "teacher-calibration" / f"{names[0]}-{width}x{height}-every{every}"
+        cache = cache or data_dir / "teacher-calibration" / (
+            f"{names[0]}-{width}x{height}-every{every}" + (f"-start{start}" if start else "") + tag + qtag)
         return calibrate_command(scene_map, map_file, scans, dataset.intrinsics, every, width, height, negatives,
-                                 cache, wrong_m, wrong_deg, plot, refresh, as_json)
+                                 cache, wrong_m, wrong_deg, plot, refresh, as_json, query_conf, start)
     with progress_bar(f"hloc teacher ({names[0]})", len(frames)) as update:
-        rows = measure(scene_map, frames, dataset.intrinsics, width, height, update)
+        rows = measure(scene_map, frames, dataset.intrinsics, width, height, update, conf=query_conf)
 
     with progress_bar("negatives", 3 * negatives) as update:
-        negative_rows = measure_negatives(scene_map, negative_images(negatives), dataset.intrinsics, update)
+        negative_rows = measure_negatives(scene_map, negative_images(negatives), dataset.intrinsics, update,
+                                          conf=query_conf)
     by_extractor = {names[0]: (rows, negative_rows)}
     for name in names[1:]:
         other = load_map(map_files[name])
         with progress_bar(f"hloc teacher ({name})", len(frames)) as update:
-            other_rows = measure(other, frames, dataset.intrinsics, width, height, update)
+            other_rows = measure(other, frames, dataset.intrinsics, width, height, update, conf=query_conf)
         with progress_bar(f"negatives ({name})", 3 * negatives) as update:
             by_extractor[name] = (other_rows, measure_negatives(other, negative_images(negatives),
-                                                                dataset.intrinsics, update))
+                                                                dataset.intrinsics, update, conf=query_conf))
 
     default_gate = label_quality.default_conf
     timing = {k: float(np.median([r.get(k, 0.0) for r in rows]))
-              for k in ("cpu_ms", "wall_ms", "features", "retrieval", "matching", "pnp")}
+              for k in ("cpu_ms", "wall_ms", "features", "retrieval", "matching", "pnp", "refine")}
     timing["p90_cpu_ms"] = float(np.percentile([r["cpu_ms"] for r in rows], 90))
     report = {
         "resolution": [width, height], "map": str(map_file), "wrong_threshold_m": wrong_m,
@@ -135,7 +180,7 @@ def command(
         "by_extractor": {name: {
             "map": str(map_files[name]),
             "median_ms_per_query": {k: float(np.median([r.get(k, 0.0) for r in r_rows]))
-                                    for k in ("cpu_ms", "features", "retrieval", "matching", "pnp")},
+                                    for k in ("cpu_ms", "features", "retrieval", "matching", "pnp", "refine")},
             "all": outcome(r_rows, default_gate, wrong_m, wrong_deg),
             "per_condition": {f"{s.name}: {s.description}": outcome([r for r in r_rows if r["scan"] == s.name],
                                                                     default_gate, wrong_m, wrong_deg)
@@ -169,7 +214,7 @@ def command(
     for name, block in report["by_extractor"].items():
         ms = block["median_ms_per_query"]
         console.print(table(f"{name}: {ms['cpu_ms']:.1f} ms CPU / query (features {ms['features']:.1f}, "
-                            f"matching {ms['matching']:.1f}, PnP {ms['pnp']:.1f})",
+                            f"matching {ms['matching']:.1f}, PnP {ms['pnp']:.1f}, refinement {ms['refine']:.1f})",
                             {**block["per_condition"], "all": block["all"], "negatives": block["negatives"]}))
     console.print(table("gate sweep: min_inliers", report["sweep_min_inliers"]))
     console.print(table("gate sweep: min_inlier_ratio", report["sweep_min_inlier_ratio"]))
