@@ -151,6 +151,9 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
                backbone: str = typer.Option("small", help="small | resnet-tiny | lite0 | auto"),
                teacher: str = typer.Option("hloc", help="teacher kind: hloc | retrieval | external | ..."),
                teacher_conf: str = typer.Option("{}", help="teacher settings as JSON"),
+               features: str = typer.Option("sift", "--features", help="local features of the teacher's map: "
+                                            "sift | xfeat | xfeat+sift (night and heavy snow; 2x the CPU per "
+                                            "label; docs/teacher.md)"),
                seed: int = typer.Option(0, help="seed of training and of the held-out split"),
                as_json: bool = typer.Option(False, "--json", help="print the published version as JSON")) -> None:
     """Build the scene's teacher map and Train-only model, and publish it as version 1.
@@ -162,6 +165,10 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
         fail(f"scene name {scene!r}: use letters, digits, '_', '-', '.' (at most 64)")
     check_model_options(arch, backbone, max_iters)
     tconf = check_teacher(teacher, teacher_conf)
+    with requires("server"):
+        from server.teacher.mapping import FEATURES
+    if features not in FEATURES:
+        fail(f"unknown features {features!r}; choose one of {', '.join(FEATURES)}")
     if not data_dir.is_dir():
         fail(f"{data_dir} is not a directory")
     with requires("server"):
@@ -179,6 +186,7 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
         with deferred_progress_bar(f"Train-only {arch}") as update:
             row = init_scene(settings, db, scene, data_dir,
                              {"arch": arch, "teacher": teacher, "teacher_conf": tconf,
+                              "map_conf": {"features": features},
                               "train_conf": {"max_iters": max_iters, "backbone": backbone, "seed": seed,
                                              "split_seed": seed}},
                              progress=update)
@@ -188,7 +196,8 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
         db.dispose()
     if as_json:
         typer.echo(json.dumps({"scene": scene, "version": row.version, "sha256": row.sha256, "arch": arch,
-                               "backbone": backbone, "teacher": teacher}, indent=2))
+                               "backbone": backbone, "teacher": teacher,
+                               "features": features if teacher in MAP_TEACHERS else None}, indent=2))
     else:
         typer.echo(f"scene {scene}: published version {row.version} (sha256 {row.sha256})")
 
