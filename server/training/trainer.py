@@ -6,8 +6,9 @@ One `Trainer` owns the model, the learnable loss weights, the optimizer and the 
 Two implementations of the same step (``conf["step"]``, docs/training.md "Step speed"):
 
 * ``"fast"`` (default): the cache keeps each image as a uint8 RGB tensor; jitter and normalisation run as a
-  few batched torch ops on the stacked batch (no per-image numpy float copies); multi-tensor (``foreach``)
-  AdamW; denormals flushed; ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
+  few batched torch ops on the stacked batch (no per-image numpy float copies); AdamW's fused CPU kernel
+  (``fused=True``: one pass over each parameter instead of a dozen elementwise ops); denormals flushed;
+  ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
 * ``"reference"``: the original numpy data path (per-image jitter, ``normalize`` per image) and AdamW's
   per-parameter loop. Same distributions, different random streams: not bit-identical to ``"fast"``.
 
@@ -49,15 +50,18 @@ def color_jitter(images: np.ndarray, rng: np.random.Generator, strength: float) 
 
 def color_jitter_tensor(images: torch.Tensor, generator: torch.Generator, strength: float,
                         mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """uint8 [B, 3, h, w] RGB -> float32 normalised [B, 3, h, w]: `color_jitter` then `normalize`, batched."""
-    x = images.float()
+    """uint8 [B, 3, h, w] RGB -> float32 normalised [B, 3, h, w] (channels_last): `color_jitter` then
+    `normalize`, batched.
+
+    Brightness b, contrast c and saturation s applied in turn are one affine map per image,
+    y = s c b x + (1 - s) c b gray(x) + (1 - c) b mean(x) (gray: the mean over channels), so the batch is
+    read in about five passes instead of a dozen; same draws, equal to the step-by-step form to rounding."""
+    x = images.to(dtype=torch.float32, memory_format=torch.channels_last)
     if strength > 0:
         b, c, s = torch.rand(3, len(x), 1, 1, 1, generator=generator) * (2 * strength) + (1 - strength)
-        x = x * b
-        m = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = (x - m) * c + m
-        gray = x.mean(dim=1, keepdim=True)
-        x = (gray + (x - gray) * s).clamp_(0, 255)
+        gray = x.mean(dim=1, keepdim=True)                   # [B, 1, h, w]
+        offset = (1 - c) * b * gray.mean(dim=(2, 3), keepdim=True)
+        x = torch.addcmul(offset, x, s * c * b).add_(gray.mul_((1 - s) * c * b)).clamp_(0, 255)
     return x.sub_(mean).div_(std)
 
 
@@ -100,8 +104,12 @@ class Trainer:
                    for h in self.model.heads.values()]
         return groups
 
+    def _optimizer_impl(self) -> dict[str, bool | None]:
+        """fused: the same update as the per-parameter loop (rounding aside), about 3x cheaper on the CPU."""
+        return {"fused": True, "foreach": None} if self.fast else {"fused": None, "foreach": False}
+
     def _make_optimizer(self) -> torch.optim.Optimizer:
-        return torch.optim.AdamW(self._param_groups(), lr=self.conf["lr"], foreach=self.fast)
+        return torch.optim.AdamW(self._param_groups(), lr=self.conf["lr"], **self._optimizer_impl())
 
     def add_scene_head(self, scene: str) -> None:
         """After ``model.add_scene``: train the new head too, keeping the optimizer state of the others."""
@@ -123,6 +131,8 @@ class Trainer:
         state = torch.load(path, map_location="cpu", weights_only=True)
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # the saved groups carry the parent's implementation flags
+            group.update(self._optimizer_impl())
         return True
 
     # --- one step -------------------------------------------------------------------------------------

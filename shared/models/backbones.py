@@ -212,11 +212,15 @@ def _conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> list
 
 
 class BasicBlock(nn.Module):
-    """ResNet's basic block: two 3x3 conv + BN, the input added back, then ReLU."""
+    """ResNet's basic block: two 3x3 conv + BN (optionally squeeze-excitation on them, as SE-ResNet), the
+    input added back, then ReLU."""
 
-    def __init__(self, c: int):
+    def __init__(self, c: int, se: bool = False):
         super().__init__()
-        self.body = nn.Sequential(*_conv_bn_relu(c, c), nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c))
+        layers = [*_conv_bn_relu(c, c), nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c)]
+        if se:
+            layers.append(SqueezeExcite(c, max(8, c // 4)))
+        self.body = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: [B, C, H, W] -> [B, C, H, W]."""
@@ -235,6 +239,7 @@ class ResNetTiny(nn.Module):
         "pretrained": False,            # accepted for the common interface; no weights are packaged, ignored
         "widths": (16, 32, 64, 96, 192),  # output channels of the five stride-2 3x3 conv + BN + ReLU stages
         "blocks": (0, 0, 0, 1, 1),        # basic residual blocks after each stage's downsampling conv
+        "se": (0, 0, 0, 0, 0),            # 1: squeeze-excitation (channel gating) in that stage's blocks
         "out_channels": 384,              # the final 1x1 conv + BN + ReLU (what heads see)
         "normalize_input": False,         # per-image, per-channel mean/std normalisation of the input first
                                           # (instance norm without weights): invariant to global gain/offset
@@ -243,13 +248,14 @@ class ResNetTiny(nn.Module):
     def __init__(self, conf: dict | None = None, **kwargs):
         super().__init__()
         self.conf = conf = merge_conf(self, conf, kwargs)
-        if len(conf["widths"]) != len(conf["blocks"]):
-            raise ValueError(f"widths {conf['widths']} and blocks {conf['blocks']} need one entry per stage")
+        if not len(conf["widths"]) == len(conf["blocks"]) == len(conf["se"]):
+            raise ValueError(f"widths {conf['widths']}, blocks {conf['blocks']} and se {conf['se']} need one "
+                             "entry per stage")
         layers: list[nn.Module] = []
         cin = 3
-        for width, blocks in zip(conf["widths"], conf["blocks"], strict=True):
+        for width, blocks, se in zip(conf["widths"], conf["blocks"], conf["se"], strict=True):
             layers += _conv_bn_relu(cin, width, 3, 2)
-            layers += [BasicBlock(width) for _ in range(blocks)]
+            layers += [BasicBlock(width, bool(se)) for _ in range(blocks)]
             cin = width
         layers += _conv_bn_relu(cin, conf["out_channels"], 1)
         self.features = nn.Sequential(*layers)
@@ -268,8 +274,16 @@ class ResNetTinyNormalized(ResNetTiny):
     default_conf = {**ResNetTiny.default_conf, "normalize_input": True}
 
 
+class ResNetTinySE(ResNetTiny):
+    """``resnet-tiny`` with squeeze-excitation in the residual blocks of the last two stages (10x8x96 and
+    5x4x192): the channel gating ``small`` has, where it costs least (two tiny 1x1 convs on a pooled vector).
+    Shapes as ``resnet-tiny``: [B, 3, 120, 160] -> [B, 384, 4, 5]."""
+
+    default_conf = {**ResNetTiny.default_conf, "se": (0, 0, 0, 1, 1)}
+
+
 BACKBONES = {"lite0": EfficientNetLite0, "small": MobileNetSmall, "resnet-tiny": ResNetTiny,
-             "resnet-tiny-in": ResNetTinyNormalized}
+             "resnet-tiny-in": ResNetTinyNormalized, "resnet-tiny-se": ResNetTinySE}
 
 
 def build_backbone(name: str, pretrained: bool) -> nn.Module:

@@ -8,11 +8,11 @@ import torch
 
 from shared.checkpoint import export_onnx, load_checkpoint, read_manifest, save_checkpoint
 from shared.models.apr import build_model
-from shared.models.backbones import BACKBONES, ResNetTiny
+from shared.models.backbones import BACKBONES, ResNetTiny, SqueezeExcite
 from shared.preprocess import default_conf as preprocess
 
 
-@pytest.mark.parametrize("name", ["small", "resnet-tiny", "resnet-tiny-in"])
+@pytest.mark.parametrize("name", ["small", "resnet-tiny", "resnet-tiny-in", "resnet-tiny-se"])
 def test_a_backbone_maps_images_to_a_stride_32_map_of_out_channels(name):
     backbone = BACKBONES[name](pretrained=False).eval()
     with torch.no_grad():
@@ -25,6 +25,14 @@ def test_resnet_tiny_refuses_an_unknown_option_and_mismatched_stages():
         ResNetTiny(depth=3)
     with pytest.raises(ValueError, match="one entry per stage"):
         ResNetTiny(widths=(16, 32), blocks=(0,))
+    with pytest.raises(ValueError, match="one entry per stage"):
+        ResNetTiny(se=(0, 1))
+
+
+def test_resnet_tiny_se_gates_the_channels_of_the_last_two_stages_blocks_only():
+    gates = [m for m in BACKBONES["resnet-tiny-se"]().modules() if isinstance(m, SqueezeExcite)]
+    assert [g.expand.out_channels for g in gates] == [96, 192]
+    assert not any(isinstance(m, SqueezeExcite) for m in ResNetTiny().modules())  # old checkpoints' layout
 
 
 def test_resnet_tiny_in_is_blind_to_a_global_gain_and_offset_of_its_input():
@@ -37,7 +45,8 @@ def test_resnet_tiny_in_is_blind_to_a_global_gain_and_offset_of_its_input():
 
 
 @pytest.mark.parametrize("arch, backbone", [("posenet", "resnet-tiny"), ("posetransformer", "resnet-tiny"),
-                                            ("posenet", "resnet-tiny-in")])
+                                            ("posenet", "resnet-tiny-in"), ("posenet", "resnet-tiny-se"),
+                                            ("posetransformer", "resnet-tiny-se")])
 def test_resnet_tiny_exports_an_onnx_graph_that_matches_torch(tmp_path, arch, backbone):
     torch.manual_seed(0)
     model = build_model(arch, backbone=backbone, scenes=["scene"], pretrained=False).eval()
@@ -51,7 +60,7 @@ def test_resnet_tiny_exports_an_onnx_graph_that_matches_torch(tmp_path, arch, ba
     np.testing.assert_allclose(np.abs(q_onnx), np.abs(torch.nn.functional.normalize(q, dim=-1).numpy()), atol=1e-4)
 
 
-@pytest.mark.parametrize("backbone", ["small", "resnet-tiny"])
+@pytest.mark.parametrize("backbone", ["small", "resnet-tiny", "resnet-tiny-se"])
 def test_a_checkpoint_loads_with_the_backbone_its_manifest_names(tmp_path, backbone):
     torch.manual_seed(0)
     model = build_model("posenet", backbone=backbone, scenes=["scene"], pretrained=False).eval()

@@ -1,0 +1,53 @@
+"""The fast training step (``step="fast"``): its folded colour jitter is the step-by-step definition, and its
+optimizer is AdamW's fused kernel, also after loading a state saved by the other step."""
+
+import cv2
+import numpy as np
+import torch
+
+from server.training.samples import Sample
+from server.training.train import default_conf
+from server.training.trainer import Trainer, color_jitter_tensor
+from shared.geometry import Pose
+from shared.models.apr import build_model
+
+MEAN = torch.tensor(default_conf["preprocess"]["mean"], dtype=torch.float32).view(1, 3, 1, 1)
+STD = torch.tensor(default_conf["preprocess"]["std"], dtype=torch.float32).view(1, 3, 1, 1)
+
+
+def test_the_folded_jitter_equals_brightness_contrast_saturation_clamp_then_normalize():
+    images = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (6, 3, 24, 32), dtype=np.uint8))
+    out = color_jitter_tensor(images, torch.Generator().manual_seed(5), 0.4, MEAN, STD)
+    b, c, s = torch.rand(3, 6, 1, 1, 1, generator=torch.Generator().manual_seed(5)) * 0.8 + 0.6  # same draws
+    x = images.float() * b                                  # brightness
+    m = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - m) * c + m                                     # contrast about the image mean
+    gray = x.mean(dim=1, keepdim=True)
+    x = (gray + (x - gray) * s).clamp(0, 255)               # saturation about the gray image
+    torch.testing.assert_close(out, (x - MEAN) / STD, atol=1e-5, rtol=1e-5)
+    assert out.is_contiguous(memory_format=torch.channels_last)
+
+
+def _trainer(step: str, tmp_path) -> tuple[Trainer, list[Sample]]:
+    samples = []
+    for i in range(4):
+        path = tmp_path / f"{i}.png"
+        cv2.imwrite(str(path), np.full((120, 160, 3), 40 * i, np.uint8))
+        samples.append(Sample(path, Pose(np.array([i, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0])), "scene"))
+    torch.manual_seed(0)
+    model = build_model("posenet", backbone="resnet-tiny", scenes=["scene"], pretrained=False)
+    return Trainer(model, default_conf["preprocess"], {**default_conf, "step": step}), samples
+
+
+def test_the_fast_step_keeps_the_fused_optimizer_after_loading_a_reference_steps_state(tmp_path):
+    reference, samples = _trainer("reference", tmp_path)
+    reference.step(samples, 1e-3)
+    reference.save_state(tmp_path)
+    fast, _ = _trainer("fast", tmp_path)
+    assert fast.load_state(tmp_path)
+    assert all(g["fused"] and not g["foreach"] for g in fast.optimizer.param_groups)
+    assert torch.equal(fast.optimizer.state_dict()["state"][0]["exp_avg"],
+                       reference.optimizer.state_dict()["state"][0]["exp_avg"])  # the moments carried over
+    before = next(fast.model.parameters()).detach().clone()
+    fast.step(samples, 1e-3)
+    assert not torch.equal(next(fast.model.parameters()), before)
