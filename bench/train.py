@@ -10,8 +10,10 @@ threads. The two sides:
   the trainer's default ``step="fast"``.
 
 Both run on the same images in the same run, interleaved block by block so that load from other work hits
-both alike. The figure that counts is the ratio (reference ms / product ms). FLOPs of one step (each side)
-come from ``torch.utils.flop_counter.FlopCounterMode``.
+both alike. Each side runs in its own (spawned) process: the product's step changes process-wide settings
+(glibc's allocator keeps freed buffers, denormals flushed) that the reference did not have. The figure that
+counts is the ratio (reference ms / product ms). FLOPs of one step (each side) come from
+``torch.utils.flop_counter.FlopCounterMode``.
 
 ``--processes K`` adds a data-parallel measurement (`server.training.distributed`): the product's step with
 the same global batch split over K gloo ranks on loopback against one process, wall time per iteration.
@@ -82,34 +84,68 @@ def step_flops(trainer, batch) -> int:
     return int(counter.get_total_flops())
 
 
-def measure(arch: str, backbone: str, threads: int, batch: int, blocks: int, per_block: int, samples,
-            compile_: bool) -> dict:
-    """-> {"reference": {ms, images_s, gflop_per_step}, "fast": {...}, "speedup"}, medians of interleaved blocks."""
-    import torch
-
+def _side(conn, arch: str, backbone: str, step: str, threads: int, batch: int, samples, compile_: bool) -> None:
+    """One side of `measure` in its own process: answers ("steps", n) with n timed steps' ms, "flops" with
+    one step's FLOPs, None by exiting."""
     from server.training.trainer import set_threads
 
     set_threads(threads)
-    trainers = {"reference": _trainer(arch, REFERENCE["backbone"], REFERENCE["step"], samples),
-                "fast": _trainer(arch, backbone, "fast", samples, compile_)}
+    trainer = _trainer(arch, backbone, step, samples, compile_)
     data = _batches(samples, batch)
-    for t in trainers.values():  # warm-up (and compilation, when asked)
-        for _ in range(3):
-            t.step(next(data), 1e-4)
-    ms: dict[str, list[float]] = {k: [] for k in trainers}
-    for _ in range(blocks):  # interleaved: reference block, fast block, ...
-        for name, t in trainers.items():
-            for _ in range(per_block):
-                b = next(data)
-                t0 = time.perf_counter()
-                t.step(b, 1e-4)
-                ms[name].append((time.perf_counter() - t0) * 1000)
+    for _ in range(3):  # warm-up (and compilation, when asked)
+        trainer.step(next(data), 1e-4)
+    conn.send("ready")
+    while (request := conn.recv()) is not None:
+        if request == "flops":
+            conn.send(step_flops(trainer, next(data)))
+            continue
+        ms = []
+        for _ in range(request[1]):
+            b = next(data)
+            t0 = time.perf_counter()
+            trainer.step(b, 1e-4)
+            ms.append((time.perf_counter() - t0) * 1000)
+        conn.send(ms)
+
+
+def measure(arch: str, backbone: str, threads: int, batch: int, blocks: int, per_block: int, samples,
+            compile_: bool) -> dict:
+    """-> {"reference": {ms, images_s, gflop_per_step}, "fast": {...}, "speedup"}, medians of interleaved blocks
+    (reference block, product block, ...), each side in its own process on the same batches."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    sides = {"reference": (REFERENCE["backbone"], REFERENCE["step"]), "fast": (backbone, "fast")}
+    conns, procs = {}, []
+    try:
+        for name, (bb, step) in sides.items():
+            conns[name], child = context.Pipe()
+            procs.append(context.Process(target=_side, args=(child, arch, bb, step, threads, batch, samples,
+                                                             compile_ and name == "fast"), daemon=True))
+            procs[-1].start()
+        for conn in conns.values():
+            if conn.recv() != "ready":
+                raise RuntimeError("a bench train side failed to start")
+        ms: dict[str, list[float]] = {k: [] for k in sides}
+        for _ in range(blocks):
+            for name, conn in conns.items():
+                conn.send(("steps", per_block))
+                ms[name] += conn.recv()
+        flops = {}
+        for name, conn in conns.items():
+            conn.send("flops")
+            flops[name] = conn.recv()
+            conn.send(None)
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.terminate()
     out: dict = {name: {"ms": float(np.median(v)), "images_s": batch * 1000 / float(np.median(v)),
-                        "gflop_per_step": step_flops(trainers[name], next(data)) / 1e9} for name, v in ms.items()}
+                        "gflop_per_step": flops[name] / 1e9} for name, v in ms.items()}
     out["reference"].update(REFERENCE)
     out["fast"].update(backbone=backbone, step="fast")
     out["speedup"] = out["reference"]["ms"] / out["fast"]["ms"]
-    torch.set_num_threads(1)
     return out
 
 

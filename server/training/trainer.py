@@ -8,7 +8,8 @@ Two implementations of the same step (``conf["step"]``, docs/training.md "Step s
 * ``"fast"`` (default): the cache keeps each image as a uint8 RGB tensor; jitter and normalisation run as a
   few batched torch ops on the stacked batch (no per-image numpy float copies); AdamW's fused CPU kernel
   (``fused=True``: one pass over each parameter instead of a dozen elementwise ops); denormals flushed;
-  ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
+  glibc's allocator keeps freed activation buffers instead of handing them back to the kernel
+  (`keep_freed_memory`); ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
 * ``"reference"``: the original numpy data path (per-image jitter, ``normalize`` per image) and AdamW's
   per-parameter loop. Same distributions, different random streams: not bit-identical to ``"fast"``.
 
@@ -65,6 +66,27 @@ def color_jitter_tensor(images: torch.Tensor, generator: torch.Generator, streng
     return x.sub_(mean).div_(std)
 
 
+# glibc mallopt parameters (malloc.h): allocations below the mmap threshold come from the heap, and the heap
+# is shrunk only when more than the trim threshold is free at its top
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+KEEP_FREED = {"mmap_threshold": 32 << 20,   # glibc's documented maximum; a batch's largest activation is ~10 MB
+              "trim_threshold": 512 << 20}  # freed memory a training process may keep for the next step
+
+
+def keep_freed_memory() -> bool:
+    """Process-wide: let glibc reuse freed activation buffers instead of unmapping/trimming and page-faulting
+    them back every step (a posetransformer step took ~6000 minor page faults, 24 MB zeroed by the kernel;
+    ~400 after this). A no-op returning False where the C library is not glibc."""
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, KEEP_FREED["mmap_threshold"])
+                and mallopt(_M_TRIM_THRESHOLD, KEEP_FREED["trim_threshold"]))
+
+
 def set_threads(n: int) -> None:
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
@@ -90,6 +112,7 @@ class Trainer:
         self.world_size = 1
         if self.fast:
             torch.set_flush_denormal(True)
+            keep_freed_memory()
             if conf.get("compile"):
                 self.forward_model = torch.compile(model)
 
