@@ -48,7 +48,7 @@ default_conf: dict[str, Any] = {
     "seed": 0,
     "split_seed": 0,          # the held-out protocol's seed
     "threads": 1,              # torch intra-op threads; 2 spin-wait badly when the cores are shared (worker, CI)
-    "step": "fast",           # "fast" (uint8 tensor cache, batched jitter, fused AdamW) | "reference"
+    "step": "fast",           # "fast" (uint8 tensor cache, batched jitter, foreach AdamW) | "reference"
     "compile": False,         # torch.compile the model (inductor); measured slower on this CPU (docs/training.md)
     "onnx": True,
     "preprocess": default_preprocess,

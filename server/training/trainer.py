@@ -6,8 +6,8 @@ One `Trainer` owns the model, the learnable loss weights, the optimizer and the 
 Two implementations of the same step (``conf["step"]``, docs/training.md "Step speed"):
 
 * ``"fast"`` (default): the cache keeps each image as a uint8 RGB tensor; jitter and normalisation run as a
-  few batched torch ops on the stacked batch (no per-image numpy float copies); AdamW's fused CPU kernel
-  (``fused=True``: one pass over each parameter instead of a dozen elementwise ops); denormals flushed;
+  few batched torch ops on the stacked batch (no per-image numpy float copies); multi-tensor (``foreach``)
+  AdamW; denormals flushed;
   glibc's allocator keeps freed activation buffers instead of handing them back to the kernel
   (`keep_freed_memory`); ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
 * ``"reference"``: the original numpy data path (per-image jitter, ``normalize`` per image) and AdamW's
@@ -128,8 +128,9 @@ class Trainer:
         return groups
 
     def _optimizer_impl(self) -> dict[str, bool | None]:
-        """fused: the same update as the per-parameter loop (rounding aside), about 3x cheaper on the CPU."""
-        return {"fused": True, "foreach": None} if self.fast else {"fused": None, "foreach": False}
+        """foreach (fast) or the per-parameter loop (reference). ``fused=True`` was 3x cheaper per
+        optimizer step but is not used: a round regression test failed with it (docs/training.md)."""
+        return {"fused": None, "foreach": True} if self.fast else {"fused": None, "foreach": False}
 
     def _make_optimizer(self) -> torch.optim.Optimizer:
         return torch.optim.AdamW(self._param_groups(), lr=self.conf["lr"], **self._optimizer_impl())

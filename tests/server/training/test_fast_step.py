@@ -1,5 +1,5 @@
 """The fast training step (``step="fast"``): its folded colour jitter is the step-by-step definition, and its
-optimizer is AdamW's fused kernel, also after loading a state saved by the other step."""
+optimizer stays multi-tensor (foreach) AdamW after loading a state saved by the other step."""
 
 import cv2
 import numpy as np
@@ -39,13 +39,13 @@ def _trainer(step: str, tmp_path) -> tuple[Trainer, list[Sample]]:
     return Trainer(model, default_conf["preprocess"], {**default_conf, "step": step}), samples
 
 
-def test_the_fast_step_keeps_the_fused_optimizer_after_loading_a_reference_steps_state(tmp_path):
+def test_the_fast_step_keeps_its_foreach_optimizer_after_loading_a_reference_steps_state(tmp_path):
     reference, samples = _trainer("reference", tmp_path)
     reference.step(samples, 1e-3)
     reference.save_state(tmp_path)
     fast, _ = _trainer("fast", tmp_path)
     assert fast.load_state(tmp_path)
-    assert all(g["fused"] and not g["foreach"] for g in fast.optimizer.param_groups)
+    assert all(g["foreach"] and not g["fused"] for g in fast.optimizer.param_groups)
     assert torch.equal(fast.optimizer.state_dict()["state"][0]["exp_avg"],
                        reference.optimizer.state_dict()["state"][0]["exp_avg"])  # the moments carried over
     before = next(fast.model.parameters()).detach().clone()
