@@ -6,7 +6,7 @@ threads. The two sides:
 
 * **reference**: what training was before issue #16, the ``small`` backbone (MobileNetV3-small-like) with
   the plain eager step (``step="reference"``: numpy per-image jitter and normalisation, AdamW's default loop);
-* **product**: the ``resnet-tiny`` backbone (dense 3x3 convolutions; ``--backbone`` to time another) with
+* **product**: the ``resnet-tiny-se`` backbone (dense 3x3 convolutions; ``--backbone`` to time another) with
   the trainer's default ``step="fast"``.
 
 Both run on the same images in the same run, interleaved block by block so that load from other work hits
@@ -32,7 +32,7 @@ import typer
 from condo.errors import fail
 
 REFERENCE = {"backbone": "small", "step": "reference"}  # the training step before issue #16
-PRODUCT_BACKBONE = "resnet-tiny"  # issue #16's CPU-friendly backbone, timed with the fast step
+PRODUCT_BACKBONE = "resnet-tiny-se"  # the default backbone since issue #16, timed with the fast step
 
 
 def _samples(tmp: Path, n: int = 64):

@@ -30,7 +30,8 @@ logger = logging.getLogger(__name__)
 
 default_conf: dict[str, Any] = {
     "arch": "posenet",
-    "backbone": "small",      # "small" (scratch), "lite0" (ImageNet weights), "auto" (lite0 if installed)
+    "backbone": "resnet-tiny-se",  # from scratch: "resnet-tiny-se" | "small" | "resnet-tiny"; "lite0" (ImageNet
+                                   # weights); "auto" (lite0 if installed). docs/models.md "Backbones"
     "pretrained": True,       # load ImageNet weights when the backbone has them
     "scene": None,            # one scene of the dataset; None: the first (posenet) or all (posetransformer)
     "batch_size": 32,

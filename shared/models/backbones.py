@@ -5,9 +5,11 @@
 * ``small``: a MobileNetV3-small-like net trained from scratch; needs nothing; few FLOPs, but its depthwise
   5x5 convolutions, squeeze-excitation and hard-swish are slow to *train* on a CPU.
 * ``resnet-tiny``: dense 3x3 convolutions, batch norm and ReLU, two basic residual blocks, from scratch;
-  about 2x cheaper per training iteration than ``small`` on a CPU and no slower on the client; held-out
-  error within ``small``'s seed-to-seed spread, not shown equal (docs/models.md "Backbones").
+  about 2x cheaper per training iteration than ``small`` on a CPU and no slower on the client; failed the
+  demo's night scan on both seeds tried, so not equal to ``small`` (docs/training.md "Step speed").
   ``resnet-tiny-in``: the same with each input image instance-normalised first (experimental).
+* ``resnet-tiny-se`` (the default): ``resnet-tiny`` with squeeze-excitation in the last two stages' blocks;
+  as fast, and equal to ``small`` in held-out accuracy at equal iterations as docs/training.md defines it.
 
 Every backbone maps images [B, 3, H, W] to a stride-32 feature map [B, out_channels, ceil(H/32), ceil(W/32)]
 (5x4 at 160x120), exposes ``out_channels``, and takes a conf merged over its commented ``default_conf``.
@@ -293,5 +295,6 @@ def build_backbone(name: str, pretrained: bool) -> nn.Module:
 
 
 def default_backbone() -> str:
-    """Lite0 with ImageNet weights when its wheel is installed (closest to the paper's EfficientNet-B0)."""
-    return "lite0" if imagenet_weights_path("lite0") else "small"
+    """Lite0 with ImageNet weights when its wheel is installed (closest to the paper's EfficientNet-B0), else
+    the default from-scratch backbone."""
+    return "lite0" if imagenet_weights_path("lite0") else "resnet-tiny-se"
