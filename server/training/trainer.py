@@ -7,7 +7,9 @@ Two implementations of the same step (``conf["step"]``, docs/training.md "Step s
 
 * ``"fast"`` (default): the cache keeps each image as a uint8 RGB tensor; jitter and normalisation run as a
   few batched torch ops on the stacked batch (no per-image numpy float copies); multi-tensor (``foreach``)
-  AdamW; denormals flushed; ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
+  AdamW; denormals flushed;
+  glibc's allocator keeps freed activation buffers instead of handing them back to the kernel
+  (`keep_freed_memory`); ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
 * ``"reference"``: the original numpy data path (per-image jitter, ``normalize`` per image) and AdamW's
   per-parameter loop. Same distributions, different random streams: not bit-identical to ``"fast"``.
 
@@ -49,16 +51,40 @@ def color_jitter(images: np.ndarray, rng: np.random.Generator, strength: float) 
 
 def color_jitter_tensor(images: torch.Tensor, generator: torch.Generator, strength: float,
                         mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """uint8 [B, 3, h, w] RGB -> float32 normalised [B, 3, h, w]: `color_jitter` then `normalize`, batched."""
-    x = images.float()
+    """uint8 [B, 3, h, w] RGB -> float32 normalised [B, 3, h, w] (channels_last): `color_jitter` then
+    `normalize`, batched.
+
+    Brightness b, contrast c and saturation s applied in turn are one affine map per image,
+    y = s c b x + (1 - s) c b gray(x) + (1 - c) b mean(x) (gray: the mean over channels), so the batch is
+    read in about five passes instead of a dozen; same draws, equal to the step-by-step form to rounding."""
+    x = images.to(dtype=torch.float32, memory_format=torch.channels_last)
     if strength > 0:
         b, c, s = torch.rand(3, len(x), 1, 1, 1, generator=generator) * (2 * strength) + (1 - strength)
-        x = x * b
-        m = x.mean(dim=(1, 2, 3), keepdim=True)
-        x = (x - m) * c + m
-        gray = x.mean(dim=1, keepdim=True)
-        x = (gray + (x - gray) * s).clamp_(0, 255)
+        gray = x.mean(dim=1, keepdim=True)                   # [B, 1, h, w]
+        offset = (1 - c) * b * gray.mean(dim=(2, 3), keepdim=True)
+        x = torch.addcmul(offset, x, s * c * b).add_(gray.mul_((1 - s) * c * b)).clamp_(0, 255)
     return x.sub_(mean).div_(std)
+
+
+# glibc mallopt parameters (malloc.h): allocations below the mmap threshold come from the heap, and the heap
+# is shrunk only when more than the trim threshold is free at its top
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+KEEP_FREED = {"mmap_threshold": 32 << 20,   # glibc's documented maximum; a batch's largest activation is ~10 MB
+              "trim_threshold": 512 << 20}  # freed memory a training process may keep for the next step
+
+
+def keep_freed_memory() -> bool:
+    """Process-wide: let glibc reuse freed activation buffers instead of unmapping/trimming and page-faulting
+    them back every step (a posetransformer step took ~6000 minor page faults, 24 MB zeroed by the kernel;
+    ~400 after this). A no-op returning False where the C library is not glibc."""
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, KEEP_FREED["mmap_threshold"])
+                and mallopt(_M_TRIM_THRESHOLD, KEEP_FREED["trim_threshold"]))
 
 
 def set_threads(n: int) -> None:
@@ -86,6 +112,7 @@ class Trainer:
         self.world_size = 1
         if self.fast:
             torch.set_flush_denormal(True)
+            keep_freed_memory()
             if conf.get("compile"):
                 self.forward_model = torch.compile(model)
 
@@ -100,8 +127,13 @@ class Trainer:
                    for h in self.model.heads.values()]
         return groups
 
+    def _optimizer_impl(self) -> dict[str, bool | None]:
+        """foreach (fast) or the per-parameter loop (reference). ``fused=True`` was 3x cheaper per
+        optimizer step but is not used: a round regression test failed with it (docs/training.md)."""
+        return {"fused": None, "foreach": True} if self.fast else {"fused": None, "foreach": False}
+
     def _make_optimizer(self) -> torch.optim.Optimizer:
-        return torch.optim.AdamW(self._param_groups(), lr=self.conf["lr"], foreach=self.fast)
+        return torch.optim.AdamW(self._param_groups(), lr=self.conf["lr"], **self._optimizer_impl())
 
     def add_scene_head(self, scene: str) -> None:
         """After ``model.add_scene``: train the new head too, keeping the optimizer state of the others."""
@@ -123,6 +155,8 @@ class Trainer:
         state = torch.load(path, map_location="cpu", weights_only=True)
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # the saved groups carry the parent's implementation flags
+            group.update(self._optimizer_impl())
         return True
 
     # --- one step -------------------------------------------------------------------------------------
