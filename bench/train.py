@@ -32,7 +32,7 @@ import typer
 from condo.errors import fail
 
 REFERENCE = {"backbone": "small", "step": "reference"}  # the training step before issue #16
-PRODUCT_BACKBONE = "resnet-tiny-se"  # the default backbone since issue #16, timed with the fast step
+PRODUCT_BACKBONE = "resnet-tiny-se"  # the fast backbone of issue #16 (equal accuracy on posenet), with the fast step
 
 
 def _samples(tmp: Path, n: int = 64):

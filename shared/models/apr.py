@@ -54,7 +54,7 @@ class APR(nn.Module):
 
     arch: str = ""
     default_conf: dict[str, Any] = {
-        "backbone": "resnet-tiny-se",  # feature extractor, a key of shared.models.backbones.BACKBONES
+        "backbone": "small",    # feature extractor, a key of shared.models.backbones.BACKBONES
         "scenes": ("scene",),   # one regression head per scene name (posenet: exactly one)
         "pretrained": True,     # ImageNet weights when the backbone has them installed (never downloaded);
                                 # not recorded in the manifest: a checkpoint brings its own weights

@@ -297,4 +297,4 @@ def build_backbone(name: str, pretrained: bool) -> nn.Module:
 def default_backbone() -> str:
     """Lite0 with ImageNet weights when its wheel is installed (closest to the paper's EfficientNet-B0), else
     the default from-scratch backbone."""
-    return "lite0" if imagenet_weights_path("lite0") else "resnet-tiny-se"
+    return "lite0" if imagenet_weights_path("lite0") else "small"
