@@ -78,17 +78,17 @@ def test_synth_overwrite_replaces_the_directory_with_json_on_stdout_and_progress
 def test_scene_init_json_reports_its_stages_on_stderr(tmp_path, smoke_dataset):
     env = {"CONDO_DATA_DIR": str(tmp_path / "data")}
     assert run_condo("db", "upgrade", env=env).returncode == 0
-    result = run_condo("scene", "init", "smoke", str(smoke_dataset), "--max-iters", "4", "--features", "xfeat+sift",
+    result = run_condo("scene", "init", "smoke", str(smoke_dataset), "--max-iters", "4", "--features", "xfeat",
                        "--json", env=env)
     assert result.returncode == 0, result.stderr
     published = json.loads(result.stdout)
     assert (published["scene"], published["version"], published["teacher"]) == ("smoke", 1, "hloc")
-    assert published["features"] == "xfeat+sift"
+    assert published["features"] == "xfeat"
     from server.teacher.scenemap import load_map
 
     (map_file,) = (tmp_path / "data").rglob("*.npz")
-    scene_map = load_map(map_file)  # XFeat finds the place, its second (SIFT) map refines the pose
-    assert scene_map.conf["features"]["extractor"] == "xfeat" and scene_map.refine is not None
+    scene_map = load_map(map_file)  # the map the worker's teacher will query: XFeat, as asked
+    assert scene_map.conf["features"]["extractor"] == "xfeat"
     for stage in ("hloc teacher map, then Train-only posenet", "building the teacher map",
                   "training the Train-only posenet", "Train-only posenet: "):
         assert stage in result.stderr
