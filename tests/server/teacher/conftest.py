@@ -1,4 +1,5 @@
-"""Session fixtures: the smoke preset (shared, generated once) and a teacher map built from it by the CLI.
+"""Session fixtures: the smoke preset (shared, generated once) and the teacher maps built from it by the CLI
+(SIFT, XFeat, XFeat + SIFT), each once per session.
 
 The map leaves out the training scans' held-out frames (the default of `condo teacher build-map`), so those
 frames are honest
@@ -45,3 +46,32 @@ def heldout_frames(smoke):
     """Held-out frames of the training scans (clean conditions, not in the map)."""
     return split(smoke, seed=0).heldout
 
+
+def _build_map(smoke_dir: Path, tmp_path_factory, features: str) -> Path:
+    from condo.cli import app
+
+    out = tmp_path_factory.mktemp("map-" + features.replace("+", "-")) / "smoke.npz"
+    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
+                                      "--features", features])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def xfeat_map(smoke_dir, tmp_path_factory) -> Path:
+    """The smoke map with XFeat features (`build-map --features xfeat`)."""
+    return _build_map(smoke_dir, tmp_path_factory, "xfeat")
+
+
+@pytest.fixture(scope="session")
+def combined_map(smoke_dir, tmp_path_factory) -> Path:
+    """The smoke map of `build-map --features xfeat+sift`: an XFeat map and a SIFT map in one file."""
+    return _build_map(smoke_dir, tmp_path_factory, "xfeat+sift")
+
+
+@pytest.fixture(scope="session")
+def night(smoke):
+    """Every 4th frame of smoke's night scan (it breaks SIFT)."""
+    scan = smoke.by_role("inference")[1]
+    assert scan.conditions["time"] == "night"
+    return scan.frames[::4]

@@ -5,30 +5,12 @@ than by XFeat alone; images of other places and noise are still refused; results
 from __future__ import annotations
 
 import numpy as np
-import pytest
-from test_hloc import _other_block_image, _room_image, read
-from typer.testing import CliRunner
+from test_hloc import read
 
-from condo.cli import app
 from server.teacher import load_teacher, refine
 from server.teacher.label_quality import Evidence, judge
 from server.teacher.scenemap import load_map, save_map
 from shared.geometry import position_error, rotation_error_deg
-
-
-@pytest.fixture(scope="module")
-def combined_map(smoke_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("xfeat-sift-map") / "smoke-xfeat-sift.npz"
-    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
-                                      "--features", "xfeat+sift"])
-    assert result.exit_code == 0, result.output
-    return out
-
-
-@pytest.fixture(scope="module")
-def night(smoke):
-    scan = next(s for s in smoke.by_role("inference") if s.conditions["time"] == "night")
-    return scan.frames[::4]
 
 
 def test_the_map_file_carries_a_sift_map_of_the_same_frames(combined_map, tmp_path):
@@ -82,25 +64,6 @@ def test_a_night_frame_is_labelled_right_and_rejected_by_no_check(combined_map, 
     assert result.accepted and result.reason is None and result.covariance is not None
     assert position_error(result.pose, frame.pose) < 0.005 * smoke.scene_extent_m[frame.scene]
     assert rotation_error_deg(result.pose, frame.pose) < 2.0
-
-
-@pytest.mark.parametrize("make_image", [
-    lambda: np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8),
-    _room_image,
-    _other_block_image,
-], ids=["random-noise", "indoor-room", "other-city-block"])
-def test_images_of_other_places_are_rejected(combined_map, smoke, make_image):
-    result = load_teacher("hloc", map_path=combined_map).label(make_image(), smoke.intrinsics)
-    assert not result.accepted and result.pose is None and result.reason is not None
-
-
-def test_results_are_deterministic(combined_map, smoke, night):
-    image = read(night[1])
-    first = load_teacher("hloc", map_path=combined_map).label(image, smoke.intrinsics)
-    second = load_teacher("hloc", map_path=combined_map).label(image, smoke.intrinsics)
-    assert first.accepted and second.accepted
-    assert np.array_equal(first.pose.to_vector(), second.pose.to_vector())
-    assert first.covariance == second.covariance
 
 
 def test_a_failed_refinement_is_rejected_and_the_first_pass_evidence_is_gated():

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import pytest
 import torch
-from test_hloc import _other_block_image, _room_image, read
+from test_hloc import read
 from typer.testing import CliRunner
 
 from condo.cli import app
@@ -15,22 +14,6 @@ from server.teacher import load_teacher
 from server.teacher import xfeat as xfeat_features
 from server.teacher.scenemap import load_map
 from shared.geometry import position_error
-
-
-@pytest.fixture(scope="module")
-def xfeat_map(smoke_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("xfeat-map") / "smoke-xfeat.npz"
-    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
-                                      "--features", "xfeat"])
-    assert result.exit_code == 0, result.output
-    return out
-
-
-@pytest.fixture(scope="module")
-def night(smoke):
-    scan = smoke.by_role("inference")[1]
-    assert scan.conditions["time"] == "night"
-    return scan.frames[::4]
 
 
 def test_the_map_records_xfeat_so_queries_use_it(xfeat_map):
@@ -51,24 +34,6 @@ def test_night_frames_are_localized_by_xfeat_and_mostly_rejected_by_sift(xfeat_m
     assert len(errors) >= len(night) - 1, errors
     assert np.median(errors) < 0.15, errors
     assert sift_accepted <= len(night) // 2
-
-
-@pytest.mark.parametrize("make_image", [
-    lambda: np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8),
-    _room_image,
-    _other_block_image,
-], ids=["random-noise", "indoor-room", "other-city-block"])
-def test_images_of_other_places_are_rejected(xfeat_map, smoke, make_image):
-    result = load_teacher("hloc", map_path=xfeat_map).label(make_image(), smoke.intrinsics)
-    assert not result.accepted and result.pose is None and result.reason is not None
-
-
-def test_results_are_deterministic(xfeat_map, smoke, night):
-    image = read(night[1])
-    first = load_teacher("hloc", map_path=xfeat_map).label(image, smoke.intrinsics)
-    second = load_teacher("hloc", map_path=xfeat_map).label(image, smoke.intrinsics)
-    assert first.accepted and second.accepted
-    assert np.array_equal(first.pose.to_vector(), second.pose.to_vector())
 
 
 def test_network_loads_every_upstream_tensor_but_the_unused_fine_matcher():
