@@ -262,9 +262,9 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
             if previous.fingerprint != _fingerprint(scene, sha, meta):
                 raise ApiError(422, "idempotency_key_reused",
                                f"Idempotency-Key {idempotency_key!r} was used for a different request")
-            if (previous.status_code or 201) == 201:  # its first answer may have been the 503 below: repair
-                info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
-                await _ensure_blob(settings, blob_relpath(sha, info.content_type), data)
+            stored_as = imagecheck.sniff(data)  # the stored blob's type (the declared one is not fingerprinted)
+            if (previous.status_code or 201) == 201 and stored_as is not None:  # a 503 below may have preceded
+                await _ensure_blob(settings, blob_relpath(sha, stored_as), data)
             return JSONResponse(previous.response, status_code=previous.status_code or 201)
         try:
             info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)

@@ -189,6 +189,13 @@ def test_same_key_again_rewrites_bytes_lost_after_the_first_answer(client, db, s
     assert blob.read_bytes() == jpeg
 
 
+def test_same_key_again_with_another_declared_type_replays_the_answer(client, jpeg):
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k-type"}
+    first = client.post(URL, content=jpeg, headers=headers)
+    again = client.post(URL, content=jpeg, headers={**headers, "Content-Type": "image/png"})
+    assert first.status_code == again.status_code == 201 and again.json() == first.json()
+
+
 def test_same_key_other_payload_is_422(client, db, settings, jpeg, png):
     client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k"})
     r = client.post(URL, content=png, headers={**client_auth(), "Content-Type": "image/png", "Idempotency-Key": "k"})
