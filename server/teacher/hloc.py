@@ -20,6 +20,7 @@ from server.data.scans import Intrinsics
 from shared.geometry import Pose
 
 from . import features, label_quality, matching, refine, retrieval
+from .mapping import QUERY_FEATURES
 from .scenemap import SceneMap
 
 default_conf = {
@@ -35,9 +36,6 @@ default_conf = {
     "gate": label_quality.default_conf,  # the label gate's thresholds
     "refine": refine.default_conf,  # guided re-estimation from the map's second map, where it has one
 }
-# Queries of a map that does not say otherwise (maps before "query_features"): the 512 strongest keypoints halve
-# SIFT's matching time with the same accuracy on office-loop.
-QUERY_FEATURES = {"max_keypoints": 512}
 
 
 @dataclass

@@ -26,10 +26,13 @@ from .scenemap import SceneMap
 
 logger = logging.getLogger(__name__)
 
+# How queries of a map are described (over its "features"), recorded in the map; also the rule for maps from
+# before "query_features". SIFT: the 512 strongest keypoints halve matching time, same accuracy on office-loop.
+QUERY_FEATURES = {"max_keypoints": 512}
+
 default_conf = {
     "features": features.default_conf,
-    "query_features": {"max_keypoints": 512},  # how queries of this map are described (over "features"); SIFT:
-                                               # 512 strongest halve matching time, same accuracy on office-loop
+    "query_features": QUERY_FEATURES,
     "pairs": pairs.default_conf,
     "matching": matching.default_conf,
     "retrieval": retrieval.default_conf,
@@ -63,13 +66,19 @@ def feature_conf(name: str) -> dict:
     return FEATURES[name]
 
 
+def preset_conf(name: str, overrides: dict | None = None) -> dict:
+    """The build conf of features preset ``name`` with ``overrides`` merged per section, e.g.
+    ``preset_conf("xfeat", {"features": {"max_keypoints": 2048}})``."""
+    conf = {k: dict(v) if isinstance(v, dict) else v for k, v in feature_conf(name).items()}
+    for key, value in (overrides or {}).items():
+        conf[key] = {**conf.get(key, {}), **value} if isinstance(value, dict) else value
+    return conf
+
+
 def _merge(conf: dict | None) -> dict:
     conf = dict(conf or {})
     if isinstance(conf.get("features"), str):
-        preset = feature_conf(conf["features"])
-        conf = {**conf, "features": {}}
-        for key, value in preset.items():
-            conf[key] = {**value, **conf.get(key, {})} if isinstance(value, dict) else conf.get(key, value)
+        conf = preset_conf(conf["features"], {k: v for k, v in conf.items() if k != "features"})
     merged = {**default_conf, **conf}
     for key in ("features", "query_features", "pairs", "matching", "retrieval"):
         merged[key] = {**default_conf[key], **conf.get(key, {})}
