@@ -47,17 +47,6 @@ def digest_tag(conf: dict) -> str:
     return "" if not conf else "-" + hashlib.sha256(json.dumps(conf, sort_keys=True).encode()).hexdigest()[:8]
 
 
-def map_build_conf(name: str, overrides: dict) -> dict:
-    """The build conf of extractor ``name`` (`server.teacher.mapping.FEATURES`) with ``overrides`` merged per
-    section, e.g. ``{"features": {"max_keypoints": 2048}}``."""
-    from server.teacher.mapping import feature_conf
-
-    conf = {k: dict(v) if isinstance(v, dict) else v for k, v in feature_conf(name).items()}
-    for key, value in overrides.items():
-        conf[key] = {**conf.get(key, {}), **value} if isinstance(value, dict) else value
-    return conf
-
-
 def command(
     data_dir: Path = typer.Option(DEFAULT_DATA, "--data", help="dataset; office-loop is generated if missing"),
     map_file: Path = typer.Option(None, "--map", help="teacher map (default: DATA/teacher-map.npz, built "
@@ -88,6 +77,7 @@ def command(
     from condo.progress import console, progress_bar
     from server.data.scans import load_dataset
     from server.teacher import label_quality
+    from server.teacher.mapping import preset_conf
     from server.teacher.scenemap import load_map
     from server.teacher.teachers import build_map
 
@@ -119,7 +109,7 @@ def command(
         if not path.is_file():
             with progress_bar(f"build {name} map", None) as update:
                 try:
-                    build_map(dataset, path, conf=map_build_conf(name, map_conf), progress=update)
+                    build_map(dataset, path, conf=preset_conf(name, map_conf), progress=update)
                 except ValueError as e:
                     fail(str(e))
     scene_map = load_map(map_files[names[0]])

@@ -22,10 +22,11 @@ def test_bad_overrides_exit_2_with_a_message(smoke_dataset, args, message):
 
 
 def test_map_overrides_name_their_own_map_file():
-    from bench.teacher import digest_tag, map_build_conf
+    from bench.teacher import digest_tag
+    from server.teacher.mapping import preset_conf
 
     assert digest_tag({}) == ""
     assert digest_tag({"features": {"max_keypoints": 2048}}) != digest_tag({"features": {"max_keypoints": 1024}})
-    conf = map_build_conf("xfeat+sift", {"features": {"max_keypoints": 2048}})
+    conf = preset_conf("xfeat+sift", {"features": {"max_keypoints": 2048}})
     assert conf["features"] == {"extractor": "xfeat", "max_keypoints": 2048}
     assert conf["refine_features"] == "sift" and conf["matching"]["min_similarity"] == 0.82
