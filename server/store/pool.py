@@ -170,8 +170,8 @@ def delete_evicted_blobs(db: Database, blobs: ObjectStore | Path) -> int:
     (a missing file counts as deleted) and marks them then."""
     with db.session() as s:
         referenced, legacy = referenced_ids(s)
-        candidates = [(i, path, r) for i, path, r in s.execute(select(Image.id, Image.blob_path, Image.round_id).where(
-            Image.status == EVICTED, Image.blob_deleted_at.is_(None)))]
+        candidates = s.execute(select(Image.id, Image.blob_path, Image.round_id).where(
+            Image.status == EVICTED, Image.blob_deleted_at.is_(None))).all()
 
     def in_use(image_id: int, round_id: int | None) -> bool:
         return image_id in referenced or (legacy is not None and round_id is not None and round_id <= legacy)
