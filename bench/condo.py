@@ -30,6 +30,7 @@ from bench.condo_report import KEYS, errors_of
 from bench.condo_stages import PROTOCOL, Bench, setting_dir  # noqa: F401  (the bench's stages, re-exported)
 from condo.errors import fail
 from condo.progress import progress_bar
+from server.teacher.mapping import FEATURES
 from server.training import MAX_ITERS
 
 logger = logging.getLogger(__name__)
@@ -76,7 +77,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
     retrain_gt = bench.retrain("retrain_gt", bench.ground_truth_after(), {})
     scratch = {"train_only": train_only, "retrain_gt": read_manifest(retrain_gt)}
     result: dict[str, Any] = {
-        "seed": bench.seed, "teacher": teacher,
+        "seed": bench.seed, "teacher": teacher, "teacher_features": bench.teacher_features,
         "train_only": errors_of(condo["rounds"][0]["evaluation"]),
         "condo": errors_of(condo["rounds"][-1]["evaluation"]),
         "retrain_gt": errors_of(bench.evaluate(retrain_gt)),
@@ -90,7 +91,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
     }
     if retrain_teacher:
         pool = [x for scan_labels in labels.values() for x in scan_labels]
-        run = bench.retrain(f"retrain_teacher-{teacher}", bench.labelled() + pool, {})
+        run = bench.retrain(f"retrain_teacher-{bench.teacher_key(teacher)}", bench.labelled() + pool, {})
         result["retrain_teacher"] = errors_of(bench.evaluate(run))
         scratch["retrain_teacher"] = read_manifest(run)
     # iterated re-training: a converged Re-train from scratch after every step, by the same rule
@@ -125,6 +126,9 @@ def command(
     data: Path = typer.Option(None, "--data", help="any dataset in the 7-Scenes layout with scan roles instead"),
     seed: int = typer.Option(0, help="seed of the data, the held-out split and training"),
     teacher: str = typer.Option("hloc", help="teacher for the main table: " + " | ".join(TEACHERS)),
+    teacher_features: str = typer.Option("sift", "--teacher-features",
+                                         help="local features of the map teachers (hloc, retrieval): "
+                                              "sift | xfeat | xfeat+sift (night and heavy snow)"),
     sweep: str = typer.Option(None, help="also run a sweep: budget | teacher | replay"),
     budgets: str = typer.Option(",".join(f"{m:g}" for m in BUDGETS),
                                 help="budget multipliers of the budget sweep, comma-separated"),
@@ -155,6 +159,8 @@ def command(
         fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     if sweep not in (None, "budget", "teacher", "replay"):
         fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
+    if teacher_features not in FEATURES:
+        fail(f"unknown --teacher-features {teacher_features!r}; choose one of {', '.join(sorted(FEATURES))}")
     multipliers = _number_list("--budgets", budgets, 10, "1,0.125")
     sweep_teachers = teachers.split(",")
     if not set(sweep_teachers) <= set(TEACHERS):
@@ -179,7 +185,7 @@ def command(
                     generate(preset, data_dir, seed=s, progress=lambda d, t: update(d, t))
         bench = Bench(data_dir, setting_dir(work, name, s), arch, s,
                       {"max_iters": max_iters, "backbone": backbone, "threads": threads,
-                       "batch_size": batch_size}, quiet=False)
+                       "batch_size": batch_size}, quiet=False, teacher_features=teacher_features)
         result = {"preset": name, "arch": arch} | measure(bench, teacher, retrain_teacher, train_iterated)
         if sweep is not None:
             result.update(sweeps.run(bench, sweep, teacher, multipliers, sweep_teachers, replay_fractions))

@@ -36,8 +36,13 @@ def setting_dir(work: Path, data_name: str, seed: int) -> Path:
 class Bench:
     """One benchmark setting: a dataset, an architecture, a work directory of cached stages."""
 
-    def __init__(self, data_dir: Path, work: Path, arch: str, seed: int, train_conf: dict, quiet: bool):
+    def __init__(self, data_dir: Path, work: Path, arch: str, seed: int, train_conf: dict, quiet: bool,
+                 teacher_features: str = "sift"):
         from server.data.scans import load_dataset, split
+        from server.teacher.mapping import feature_conf
+
+        feature_conf(teacher_features)  # an unknown name fails here, before any stage runs
+        self.teacher_features = teacher_features  # local features of the map teachers (hloc, retrieval)
 
         self.dataset = load_dataset(data_dir)
         self.work, self.arch, self.seed, self.quiet = work, arch, seed, quiet
@@ -84,6 +89,13 @@ class Bench:
         revealed = [f for kind, what in steps if kind == "scan" for f in self.split.revealed_of(what.name)]
         return self.labelled(scenes) + samples_from_frames(revealed)
 
+    def teacher_key(self, teacher: str) -> str:
+        """The cache name of a teacher: its kind, and for the map teachers their features unless SIFT (the
+        default, whose caches keep their old names)."""
+        if teacher in ("hloc", "retrieval") and self.teacher_features != "sift":
+            return f"{teacher}-{self.teacher_features}"
+        return teacher
+
     # --- stages -----------------------------------------------------------------------------------------
     @contextmanager
     def timer(self, name: str):
@@ -128,7 +140,7 @@ class Bench:
         from server.teacher.accuracy import evaluate_teacher
         from server.teacher.teachers import build_map, load_teacher
 
-        cache = self.work / f"labels-{teacher}.json"
+        cache = self.work / f"labels-{self.teacher_key(teacher)}.json"
         if not cache.is_file():
             rows: dict[str, list] = {}
             for scene in self.scenes():
@@ -137,14 +149,16 @@ class Bench:
                     teacher_conf.update(NOISY_GT)
                 map_path = None
                 if teacher in ("hloc", "retrieval"):
-                    map_path = self.work / f"map-{scene}.npz"
+                    suffix = "" if self.teacher_features == "sift" else f"-{self.teacher_features}"
+                    map_path = self.work / f"map-{scene}{suffix}.npz"
                     if not map_path.is_file():
                         with progress_bar(f"map {scene}", None, not self.quiet) as update, self.timer("map"):
-                            build_map(self.dataset, map_path, scene, progress=update, split_seed=self.seed)
+                            build_map(self.dataset, map_path, scene, {"features": self.teacher_features},
+                                      progress=update, split_seed=self.seed)
                 model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
                 for scan in [s for s in self.inference_scans() if s.scene == scene]:
-                    learn = self.split.revealed_of(scan.name)
-                    with progress_bar(f"label {scan.name} ({teacher})", len(learn), not self.quiet) as update:
+                    learn, key = self.split.revealed_of(scan.name), self.teacher_key(teacher)
+                    with progress_bar(f"label {scan.name} ({key})", len(learn), not self.quiet) as update:
                         with self.timer("teacher"):
                             summary = evaluate_teacher(model, learn, self.dataset.intrinsics,
                                                        self.dataset.scene_extent_m[scene], progress=update)
@@ -174,7 +188,7 @@ class Bench:
         from server.training.samples import samples_from_frames
         from shared.checkpoint import read_manifest
 
-        tag = f"condo-{teacher}" + (f"-budget{multiplier:g}" if multiplier != 1 else "") + \
+        tag = f"condo-{self.teacher_key(teacher)}" + (f"-budget{multiplier:g}" if multiplier != 1 else "") + \
             (f"-replay{replay_fraction:g}" if replay_fraction != 1 else "")
         labels = self.teacher_labels(teacher)
         parent = self.train_only()

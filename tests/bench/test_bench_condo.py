@@ -97,6 +97,19 @@ def test_a_different_iteration_cap_or_backbone_gets_its_own_model_stages(smoke_d
     assert models().parent == tmp_path  # the map and the labels, one level up, stay shared
 
 
+def test_the_map_teachers_features_name_their_caches_apart_and_sift_keeps_the_old_names(smoke_dataset, tmp_path):
+    from bench.condo import Bench
+
+    def key(teacher, features):
+        return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": CAP, "backbone": "small"},
+                     quiet=True, teacher_features=features).teacher_key(teacher)
+
+    assert [key("hloc", "sift"), key("gt", "xfeat+sift")] == ["hloc", "gt"]
+    assert [key("hloc", "xfeat+sift"), key("retrieval", "xfeat")] == ["hloc-xfeat+sift", "retrieval-xfeat"]
+    with pytest.raises(ValueError, match="unknown features"):
+        key("hloc", "surf")
+
+
 def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_run, smoke_dataset):
     from bench.condo import Bench, setting_dir
 
