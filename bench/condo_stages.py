@@ -37,12 +37,13 @@ class Bench:
     """One benchmark setting: a dataset, an architecture, a work directory of cached stages."""
 
     def __init__(self, data_dir: Path, work: Path, arch: str, seed: int, train_conf: dict, quiet: bool,
-                 teacher_features: str = "sift"):
+                 teacher_features: str | None = None):
         from server.data.scans import load_dataset, split
-        from server.teacher.mapping import feature_conf
+        from server.teacher.mapping import DEFAULT_FEATURES, feature_conf
 
-        feature_conf(teacher_features)  # an unknown name fails here, before any stage runs
-        self.teacher_features = teacher_features  # local features of the map teachers (hloc, retrieval)
+        # local features of the map teachers (hloc, retrieval); an unknown name fails here, before any stage runs
+        self.teacher_features = teacher_features or DEFAULT_FEATURES
+        feature_conf(self.teacher_features)
 
         self.dataset = load_dataset(data_dir)
         self.work, self.arch, self.seed, self.quiet = work, arch, seed, quiet

@@ -54,14 +54,17 @@ def smoke_checkpoint(tmp_path_factory, smoke_dataset) -> Path:
 
 @pytest.fixture(scope="session")
 def bootstrapped(tmp_path_factory, smoke_dataset) -> Path:
-    """A data dir after `condo db upgrade` and `condo scene init smoke ... --max-iters 30` (version 1), made once
-    by real processes; read-only for tests (copy it: the worker tests' `data_dir`, `obs_helpers`)."""
+    """A data dir after `condo db upgrade` and `condo scene init smoke ... --max-iters 30 --features sift`
+    (version 1), made once by real processes; read-only for tests (copy it: the worker tests' `data_dir`,
+    `obs_helpers`)."""
     from processes import condo, condo_env
 
     data_dir = tmp_path_factory.mktemp("bootstrapped") / "data"
     env = condo_env(data_dir, "client-bootstrap", "admin-bootstrap")  # tokens live in the env, not the dir
     condo("db", "upgrade", env=env)
-    out = condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet", "--max-iters", "30", env=env)
+    # SIFT, half the default teacher's CPU per label: these tests are about the server, not the teacher
+    out = condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet", "--max-iters", "30",
+                "--features", "sift", env=env)
     assert "published version 1" in out.stdout
     return data_dir
 

@@ -151,9 +151,9 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
                backbone: str = typer.Option("small", help="small | resnet-tiny | lite0 | auto"),
                teacher: str = typer.Option("hloc", help="teacher kind: hloc | retrieval | external | ..."),
                teacher_conf: str = typer.Option("{}", help="teacher settings as JSON"),
-               features: str = typer.Option("sift", "--features", help="local features of the teacher's map: "
-                                            "sift | xfeat | xfeat+sift (night and heavy snow; 2x the CPU per "
-                                            "label; docs/teacher.md)"),
+               features: str = typer.Option(None, "--features", help="local features of the teacher's map and its "
+                                            "queries: xfeat+sift (the default: labels night and heavy snow) | sift "
+                                            "(half the CPU per label, fails at night) | xfeat; docs/teacher.md"),
                seed: int = typer.Option(0, help="seed of training and of the held-out split"),
                as_json: bool = typer.Option(False, "--json", help="print the published version as JSON")) -> None:
     """Build the scene's teacher map and Train-only model, and publish it as version 1.
@@ -166,7 +166,8 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
     check_model_options(arch, backbone, max_iters)
     tconf = check_teacher(teacher, teacher_conf)
     with requires("server"):
-        from server.teacher.mapping import FEATURES
+        from server.teacher.mapping import DEFAULT_FEATURES, FEATURES
+    features = features or DEFAULT_FEATURES
     if features not in FEATURES:
         fail(f"unknown features {features!r}; choose one of {', '.join(FEATURES)}")
     if not data_dir.is_dir():

@@ -32,9 +32,9 @@ def build_map_command(
     include_heldout: bool = typer.Option(False, help="also map the held-out frames (never for a benchmark: "
                                          "a held-out frame must not reach the teacher)"),
     seed: int = typer.Option(0, help="seed of the held-out split whose learnable frames are mapped"),
-    features: str = typer.Option("sift", "--features", help="sift | xfeat | xfeat+sift (local features of the "
-                                 "map and its queries; xfeat+sift labels night and heavy snow, at 2x the CPU; "
-                                 "docs/teacher.md)"),
+    features: str = typer.Option(None, "--features", help="local features of the teacher's map and its "
+                                 "queries: xfeat+sift (the default: labels night and heavy snow) | sift "
+                                 "(half the CPU per label, fails at night) | xfeat; docs/teacher.md"),
     as_json: bool = typer.Option(False, "--json", help="print the map's summary as JSON on stdout"),
 ) -> None:
     """Triangulate the teacher's map from the learnable frames of the training scans (their known poses)."""
@@ -62,7 +62,7 @@ def build_map_command(
             update(done, total, info)
 
         try:
-            conf = {"include_heldout": include_heldout, "features": features}
+            conf = {"include_heldout": include_heldout} | ({"features": features} if features else {})
             path = build_map(dataset, out, scene=scene, conf=conf, progress=progress, split_seed=seed)
         except (FileNotFoundError, ValueError) as e:
             fail(str(e))

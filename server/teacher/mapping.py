@@ -59,6 +59,11 @@ FEATURES = {
                    "query_features": {"max_keypoints": 1024}, "refine_features": "sift"},
 }
 
+# The features of a map whose build conf names none (`condo scene init`, `condo teacher build-map`, the bench).
+# xfeat+sift is the one that labels night and heavy snow within the gate (office-loop: night 92 %, heavy snow
+# 93 % accepted, <= 1 % wrong; SIFT: night 36 %), at twice SIFT's CPU per label (docs/teacher.md, "Default").
+DEFAULT_FEATURES = "xfeat+sift"
+
 
 def feature_conf(name: str) -> dict:
     if name not in FEATURES:
@@ -77,6 +82,7 @@ def preset_conf(name: str, overrides: dict | None = None) -> dict:
 
 def _merge(conf: dict | None) -> dict:
     conf = dict(conf or {})
+    conf.setdefault("features", DEFAULT_FEATURES)  # a features dict alone overrides SIFT's settings
     if isinstance(conf.get("features"), str):
         conf = preset_conf(conf["features"], {k: v for k, v in conf.items() if k != "features"})
     merged = {**default_conf, **conf}

@@ -43,7 +43,7 @@ def test_upload_label_round_publish_download_on_s3(s3_endpoint, s3_bucket, smoke
                CONDO_LABEL_BATCH="8", CONDO_PUBLISH_TOLERANCE="1.0")  # a 30-iteration model: gate loosely
     condo("db", "upgrade", env=env)
     assert "published version 1" in condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet",
-                                           "--max-iters", "30", env=env).stdout
+                                           "--max-iters", "30", "--features", "sift", env=env).stdout
     assert "e2e/models/smoke/v1/manifest.json" in _keys(s3_endpoint, s3_bucket, "e2e/models/")
     port = free_port()
     server = start(["serve", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"], env,

@@ -1,5 +1,5 @@
 """Session fixtures: the smoke preset (shared, generated once) and the teacher maps built from it by the CLI
-(SIFT, XFeat, XFeat + SIFT), each once per session.
+(SIFT, XFeat, XFeat + SIFT = the default), each once per session.
 
 The map leaves out the training scans' held-out frames (the default of `condo teacher build-map`), so those
 frames are honest
@@ -33,10 +33,11 @@ def smoke(smoke_dir) -> Dataset:
 
 @pytest.fixture(scope="session")
 def smoke_map(smoke_dir, tmp_path_factory) -> Path:
+    """The smoke map with SIFT features (`build-map --features sift`; the default is xfeat+sift)."""
     from condo.cli import app
 
     out = tmp_path_factory.mktemp("map") / "smoke.npz"
-    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out)])
+    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out), "--features", "sift"])
     assert result.exit_code == 0, result.output
     return out
 
@@ -47,12 +48,12 @@ def heldout_frames(smoke):
     return split(smoke, seed=0).heldout
 
 
-def _build_map(smoke_dir: Path, tmp_path_factory, features: str) -> Path:
+def _build_map(smoke_dir: Path, tmp_path_factory, features: str | None) -> Path:
     from condo.cli import app
 
-    out = tmp_path_factory.mktemp("map-" + features.replace("+", "-")) / "smoke.npz"
+    out = tmp_path_factory.mktemp("map-" + (features or "default").replace("+", "-")) / "smoke.npz"
     result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
-                                      "--features", features])
+                                      *(["--features", features] if features else [])])
     assert result.exit_code == 0, result.output
     return out
 
@@ -65,8 +66,9 @@ def xfeat_map(smoke_dir, tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def combined_map(smoke_dir, tmp_path_factory) -> Path:
-    """The smoke map of `build-map --features xfeat+sift`: an XFeat map and a SIFT map in one file."""
-    return _build_map(smoke_dir, tmp_path_factory, "xfeat+sift")
+    """The smoke map of `build-map` without `--features`, so of the default, xfeat+sift: an XFeat map and a
+    SIFT map in one file."""
+    return _build_map(smoke_dir, tmp_path_factory, None)
 
 
 @pytest.fixture(scope="session")

@@ -25,6 +25,17 @@ def test_the_map_file_carries_a_sift_map_of_the_same_frames(combined_map, tmp_pa
     assert np.array_equal(again.refine.descriptors, second.descriptors) and again.refine.conf == second.conf
 
 
+def test_a_build_conf_naming_no_features_gets_xfeat_sift_and_sift_settings_alone_stay_sift():
+    from server.teacher.mapping import DEFAULT_FEATURES, _merge
+
+    assert DEFAULT_FEATURES == "xfeat+sift"
+    default = _merge({})
+    assert default["features"]["extractor"] == "xfeat" and default["refine_features"] == "sift"
+    tuned = _merge({"features": {"max_keypoints": 256}})  # SIFT's own settings, as before the default changed
+    assert tuned["features"] == {**_merge({"features": "sift"})["features"], "max_keypoints": 256}
+    assert not tuned.get("refine_features")
+
+
 def test_guided_matches_around_the_true_pose_reproject_onto_their_keypoints(combined_map, smoke, heldout_frames):
     scene_map = load_map(combined_map)
     frame = heldout_frames[3]
@@ -41,6 +52,9 @@ def test_guided_matches_around_the_true_pose_reproject_onto_their_keypoints(comb
 
 
 def test_night_frames_are_labelled_and_refined_beyond_xfeat_alone(combined_map, smoke, night):
+    # the whole 24-frame night scan, not `night`'s every 4th frame: on 6 frames the two medians can tie
+    # (0.0743 vs 0.0742 m on one CPU; 0.047 vs 0.078 m over the scan)
+    night = smoke.by_role("inference")[1].frames
     refined = load_teacher("hloc", map_path=combined_map)
     alone = load_teacher("hloc", map_path=combined_map, conf={"refine": {"enabled": False}})
     wrong_m = 0.005 * smoke.scene_extent_m[night[0].scene]
