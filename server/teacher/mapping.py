@@ -48,7 +48,7 @@ Progress = Callable[[int, int, dict], None]
 
 # ``conf["features"] = NAME`` picks one of these: the map records the expanded conf, queries follow it.
 FEATURES = {
-    "sift": {},
+    "sift": {"features": {"extractor": "sift"}},  # explicit: a conf naming no features gets DEFAULT_FEATURES
     # XFeat descriptors are not SIFT's: no ratio test (a learned descriptor's second neighbour says little);
     # mutual NN with upstream's cosine floor 0.82 instead (its `match(min_cossim=0.82)`)
     "xfeat": {"features": {"extractor": "xfeat"}, "matching": {"ratio": None, "min_similarity": 0.82}},

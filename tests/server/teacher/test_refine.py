@@ -26,7 +26,7 @@ def test_the_map_file_carries_a_sift_map_of_the_same_frames(combined_map, tmp_pa
 
 
 def test_a_build_conf_naming_no_features_gets_xfeat_sift_and_sift_settings_alone_stay_sift():
-    from server.teacher.mapping import DEFAULT_FEATURES, _merge
+    from server.teacher.mapping import DEFAULT_FEATURES, _merge, preset_conf
 
     assert DEFAULT_FEATURES == "xfeat+sift"
     default = _merge({})
@@ -34,6 +34,8 @@ def test_a_build_conf_naming_no_features_gets_xfeat_sift_and_sift_settings_alone
     tuned = _merge({"features": {"max_keypoints": 256}})  # SIFT's own settings, as before the default changed
     assert tuned["features"] == {**_merge({"features": "sift"})["features"], "max_keypoints": 256}
     assert not tuned.get("refine_features")
+    for conf in ({"features": "sift"}, preset_conf("sift"), preset_conf("sift", {"seed": 3})):  # bench teacher's way
+        assert _merge(conf)["features"]["extractor"] == "sift" and not _merge(conf).get("refine_features")
 
 
 def test_guided_matches_around_the_true_pose_reproject_onto_their_keypoints(combined_map, smoke, heldout_frames):
