@@ -24,8 +24,9 @@ NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6°
 
 # bumped whenever what a stage may see changes, so no cache of an older protocol is reused
 # (2: the teacher's map holds no held-out frame; ConDo's S is Train-only's S, validation chunks excluded;
-#  3: N = revealed images, a fixed-size replay buffer, Re-train capped by the budget rule, new scenes)
-PROTOCOL = 3
+#  3: N = revealed images, a fixed-size replay buffer, Re-train capped by the budget rule, new scenes;
+#  4: early stopping may not end Train-only before half its cap)
+PROTOCOL = 4
 
 
 def setting_dir(work: Path, data_name: str, seed: int) -> Path:
@@ -105,12 +106,16 @@ class Bench:
         self.seconds[name] = round(self.seconds.get(name, 0.0) + time.time() - started, 1)
 
     def train_only(self) -> Path:
+        """The baseline, trained to convergence: early stopping may not end it before half its cap. The cosine
+        schedule has not annealed before that, and one noisy validation run once stopped office-loop posenet
+        at 2000 of 6000 iterations (best 1200, training-scan median 1.52 m; 0.56 m where it ran to 5200)."""
         from server.training.train import train_model
 
         out = self.models / "train_only"
         if not (out / "manifest.json").is_file():
             with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"), not self.quiet) as update:
-                conf = {**self.train_conf, "scene": self.scenes()[0]}  # later scenes are new scenes
+                conf = {"min_iters": self.train_conf["max_iters"] // 2, **self.train_conf,
+                        "scene": self.scenes()[0]}  # later scenes are new scenes
                 with self.timer("train_only"):
                     train_model(self.dataset, self.arch, out, conf, update)
         return out

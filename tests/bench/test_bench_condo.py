@@ -110,6 +110,16 @@ def test_the_map_teachers_features_name_their_caches_apart_and_sift_keeps_the_ol
         key("hloc", "surf")
 
 
+def test_early_stopping_never_ends_train_only_before_half_its_cap(smoke_dataset, tmp_path):
+    from bench.condo import Bench
+
+    # validating every iteration with patience 1, early stopping alone would end it at the first dip
+    bench = Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": 60, "backbone": "small", "batch_size": BATCH,
+                                                          "eval_every": 1, "patience": 1}, quiet=True)
+    manifest = read_manifest(bench.train_only())
+    assert manifest["train_conf"]["min_iters"] == 30 and manifest["iterations_run"] >= 30
+
+
 def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_run, smoke_dataset):
     from bench.condo import Bench, setting_dir
 
