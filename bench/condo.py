@@ -30,7 +30,6 @@ from bench.condo_report import KEYS, errors_of
 from bench.condo_stages import PROTOCOL, Bench, setting_dir  # noqa: F401  (the bench's stages, re-exported)
 from condo.errors import fail
 from condo.progress import progress_bar
-from server.teacher.mapping import DEFAULT_FEATURES, FEATURES
 from server.training import MAX_ITERS
 
 logger = logging.getLogger(__name__)
@@ -126,9 +125,9 @@ def command(
     data: Path = typer.Option(None, "--data", help="any dataset in the 7-Scenes layout with scan roles instead"),
     seed: int = typer.Option(0, help="seed of the data, the held-out split and training"),
     teacher: str = typer.Option("hloc", help="teacher for the main table: " + " | ".join(TEACHERS)),
-    teacher_features: str = typer.Option(DEFAULT_FEATURES, "--teacher-features",
+    teacher_features: str = typer.Option(None, "--teacher-features",
                                          help="local features of the map teachers (hloc, retrieval): "
-                                              "xfeat+sift (night and heavy snow) | sift | xfeat"),
+                                              "xfeat+sift (the default: night and heavy snow) | sift | xfeat"),
     sweep: str = typer.Option(None, help="also run a sweep: budget | teacher | replay"),
     budgets: str = typer.Option(",".join(f"{m:g}" for m in BUDGETS),
                                 help="budget multipliers of the budget sweep, comma-separated"),
@@ -159,6 +158,9 @@ def command(
         fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     if sweep not in (None, "budget", "teacher", "replay"):
         fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
+    from server.teacher.mapping import DEFAULT_FEATURES, FEATURES  # cv2 and pycolmap: not at CLI start-up
+
+    teacher_features = teacher_features or DEFAULT_FEATURES
     if teacher_features not in FEATURES:
         fail(f"unknown --teacher-features {teacher_features!r}; choose one of {', '.join(sorted(FEATURES))}")
     multipliers = _number_list("--budgets", budgets, 10, "1,0.125")
