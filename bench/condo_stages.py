@@ -25,7 +25,7 @@ NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6°
 # bumped whenever what a stage may see changes, so no cache of an older protocol is reused
 # (2: the teacher's map holds no held-out frame; ConDo's S is Train-only's S, validation chunks excluded;
 #  3: N = revealed images, a fixed-size replay buffer, Re-train capped by the budget rule, new scenes;
-#  4: early stopping may not end Train-only before half its cap)
+#  4: early stopping may end neither Train-only nor a Re-train before half its cap)
 PROTOCOL = 4
 
 
@@ -257,16 +257,18 @@ class Bench:
     def retrain(self, tag: str, samples: list, conf: dict) -> Path:
         """From scratch on S ∪ Δ, capped by the budget rule unless ``conf`` sets ``max_iters``.
 
-        Early stopping may not end it before the iteration at which Train-only converged: more data should not
-        need fewer iterations, and a noisy validation dip once stopped a posetransformer Re-train at 3000
-        where its Train-only had needed 5200 (docs/results.md)."""
+        Early stopping may not end it before the iteration at which Train-only converged, nor before half its
+        cap (the care Train-only gets): more data should not need fewer iterations; a noisy validation dip once
+        stopped a posetransformer Re-train at 3000 where its Train-only had needed 5200, and an office-loop
+        posenet Re-train at 4600 of 12 267 with training scans worse than Train-only's (docs/results.md)."""
         from server.training.train import train_samples
         from shared.checkpoint import read_manifest
 
         out = self.models / tag
         if not (out / "manifest.json").is_file():
-            conf = {"min_iters": read_manifest(self.train_only())["iterations"],
-                    "max_iters": self.retrain_cap(samples), **conf}
+            cap = conf.get("max_iters", self.retrain_cap(samples))
+            conf = {"min_iters": max(read_manifest(self.train_only())["iterations"], cap // 2), **conf,
+                    "max_iters": cap}
             train_set, validation = self.retrain_sets(samples)
             with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:
                 with self.timer(tag):

@@ -120,7 +120,8 @@ def test_early_stopping_never_ends_train_only_before_half_its_cap(smoke_dataset,
     assert manifest["train_conf"]["min_iters"] == 30 and manifest["iterations_run"] >= 30
 
 
-def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_run, smoke_dataset):
+def test_early_stopping_ends_a_retrain_neither_before_train_only_converged_nor_before_half_its_cap(
+        bench_run, smoke_dataset):
     from bench.condo import Bench, setting_dir
 
     _, work, _, _ = bench_run
@@ -129,7 +130,7 @@ def test_early_stopping_never_ends_a_retrain_before_train_only_converged(bench_r
     floor = read_manifest(bench.train_only())["iterations"]
     # validating every iteration with patience 1, early stopping alone would end it at the first dip
     run = bench.retrain("retrain-floor", bench.labelled(), {"max_iters": 60, "eval_every": 1, "patience": 1})
-    assert read_manifest(run)["iterations_run"] >= floor > 1
+    assert read_manifest(run)["iterations_run"] >= max(floor, 30) and floor > 1  # and not before half its cap
 
 
 def test_every_round_reports_the_pooled_errors_after_it(bench_run, smoke_dataset):
