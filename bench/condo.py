@@ -158,11 +158,12 @@ def command(
         fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     if sweep not in (None, "budget", "teacher", "replay"):
         fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
-    from server.teacher.mapping import DEFAULT_FEATURES, FEATURES  # cv2 and pycolmap: not at CLI start-up
+    from server.teacher.mapping import features_name  # cv2 and pycolmap: not at CLI start-up
 
-    teacher_features = teacher_features or DEFAULT_FEATURES
-    if teacher_features not in FEATURES:
-        fail(f"unknown --teacher-features {teacher_features!r}; choose one of {', '.join(sorted(FEATURES))}")
+    try:
+        teacher_features = features_name(teacher_features)
+    except ValueError as e:
+        fail(f"--teacher-features: {e}")
     multipliers = _number_list("--budgets", budgets, 10, "1,0.125")
     sweep_teachers = teachers.split(",")
     if not set(sweep_teachers) <= set(TEACHERS):

@@ -5,6 +5,9 @@ paper's compute comparison (ConDo's rounds next to iterated re-training).
   Train-only's manifest: iterations to converge per labelled image), and never below Train-only's own
   convergence point (more data should not need fewer iterations). Early stopping ends it as it ends
   Train-only, with that point as its floor.
+- **Early stopping waits for half the cap** (protocol 4), for Train-only and every Re-train alike: the
+  learning rate follows a cosine over the cap, so a model stopped in its first half has not annealed
+  (docs/evaluation.md).
 - **Converged**: a from-scratch model whose best checkpoint is within 10 % of its cap may have been cut
   short by the cap; the bench flags it (``converged: false``) instead of calling it an upper bound.
 - **Iterated re-training** is what a deployment without ConDo would pay: after every revealed scan, a
@@ -22,6 +25,12 @@ NEAR_CAP = 0.1  # a best checkpoint within this fraction of the cap: not shown t
 def retrain_cap(budget_b: float, num_samples: int, batch_size: int, floor: int) -> int:
     """Iterations a from-scratch training on ``num_samples`` images may run: the budget rule, at least ``floor``."""
     return max(math.ceil(budget_b * num_samples / batch_size), int(floor))
+
+
+def min_iters(cap: int, floor: int = 0) -> int:
+    """The iteration before which early stopping may not end a from-scratch training capped at ``cap``: half
+    the cap, and at least ``floor`` (a Re-train's: Train-only's convergence point)."""
+    return max(cap // 2, int(floor))
 
 
 def converged(manifest: dict[str, Any]) -> bool:

@@ -40,11 +40,10 @@ class Bench:
     def __init__(self, data_dir: Path, work: Path, arch: str, seed: int, train_conf: dict, quiet: bool,
                  teacher_features: str | None = None):
         from server.data.scans import load_dataset, split
-        from server.teacher.mapping import DEFAULT_FEATURES, feature_conf
+        from server.teacher.mapping import features_name
 
         # local features of the map teachers (hloc, retrieval); an unknown name fails here, before any stage runs
-        self.teacher_features = teacher_features or DEFAULT_FEATURES
-        feature_conf(self.teacher_features)
+        self.teacher_features = features_name(teacher_features)
 
         self.dataset = load_dataset(data_dir)
         self.work, self.arch, self.seed, self.quiet = work, arch, seed, quiet
@@ -91,12 +90,20 @@ class Bench:
         revealed = [f for kind, what in steps if kind == "scan" for f in self.split.revealed_of(what.name)]
         return self.labelled(scenes) + samples_from_frames(revealed)
 
+    @property
+    def features_suffix(self) -> str:
+        """What the map teachers' caches add to their names: their features, except SIFT's, whose caches keep
+        the names they had before the features were a choice."""
+        return "" if self.teacher_features == "sift" else f"-{self.teacher_features}"
+
     def teacher_key(self, teacher: str) -> str:
-        """The cache name of a teacher: its kind, and for the map teachers their features unless SIFT (the
-        default, whose caches keep their old names)."""
-        if teacher in ("hloc", "retrieval") and self.teacher_features != "sift":
-            return f"{teacher}-{self.teacher_features}"
-        return teacher
+        """The cache name of a teacher's labels and rounds: its kind (+ the features of a map teacher)."""
+        from server.teacher.teachers import MAP_TEACHERS
+
+        return teacher + (self.features_suffix if teacher in MAP_TEACHERS else "")
+
+    def map_path(self, scene: str) -> Path:
+        return self.work / f"map-{scene}{self.features_suffix}.npz"
 
     # --- stages -----------------------------------------------------------------------------------------
     @contextmanager
@@ -114,7 +121,7 @@ class Bench:
         out = self.models / "train_only"
         if not (out / "manifest.json").is_file():
             with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"), not self.quiet) as update:
-                conf = {"min_iters": self.train_conf["max_iters"] // 2, **self.train_conf,
+                conf = {"min_iters": compute.min_iters(self.train_conf["max_iters"]), **self.train_conf,
                         "scene": self.scenes()[0]}  # later scenes are new scenes
                 with self.timer("train_only"):
                     train_model(self.dataset, self.arch, out, conf, update)
@@ -134,19 +141,25 @@ class Bench:
         return out
 
     def label_quality(self, teacher: str) -> dict:
-        """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together."""
+        """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together, and
+        per scan under ``scans`` (each condition's rates: the teacher's goals are per condition)."""
         from server.teacher.accuracy import summarize_labels
 
-        rows = [r for scan_rows in self.teacher_rows(teacher).values() for r in scan_rows]
-        return {k: v for k, v in summarize_labels(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
+        def quality(rows: list[dict]) -> dict:
+            return {k: v for k, v in summarize_labels(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
+
+        per_scan = self.teacher_rows(teacher)
+        return quality([r for rows in per_scan.values() for r in rows]) | {
+            "scans": {scan: quality(rows) for scan, rows in per_scan.items()}}
 
     @functools.cache  # noqa: B019  (one Bench per command; the rows are read once per teacher)
     def teacher_rows(self, teacher: str) -> dict[str, list[dict]]:
         """`evaluate_teacher`'s rows per inference scan: the labels and, against ground truth, their quality."""
         from server.teacher.accuracy import evaluate_teacher
-        from server.teacher.teachers import build_map, load_teacher
+        from server.teacher.teachers import MAP_TEACHERS, build_map, load_teacher
 
-        cache = self.work / f"labels-{self.teacher_key(teacher)}.json"
+        key = self.teacher_key(teacher)
+        cache = self.work / f"labels-{key}.json"
         if not cache.is_file():
             rows: dict[str, list] = {}
             for scene in self.scenes():
@@ -154,16 +167,15 @@ class Bench:
                 if teacher == "noisy-gt":
                     teacher_conf.update(NOISY_GT)
                 map_path = None
-                if teacher in ("hloc", "retrieval"):
-                    suffix = "" if self.teacher_features == "sift" else f"-{self.teacher_features}"
-                    map_path = self.work / f"map-{scene}{suffix}.npz"
+                if teacher in MAP_TEACHERS:
+                    map_path = self.map_path(scene)
                     if not map_path.is_file():
                         with progress_bar(f"map {scene}", None, not self.quiet) as update, self.timer("map"):
                             build_map(self.dataset, map_path, scene, {"features": self.teacher_features},
                                       progress=update, split_seed=self.seed)
                 model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
                 for scan in [s for s in self.inference_scans() if s.scene == scene]:
-                    learn, key = self.split.revealed_of(scan.name), self.teacher_key(teacher)
+                    learn = self.split.revealed_of(scan.name)
                     with progress_bar(f"label {scan.name} ({key})", len(learn), not self.quiet) as update:
                         with self.timer("teacher"):
                             summary = evaluate_teacher(model, learn, self.dataset.intrinsics,
@@ -266,8 +278,8 @@ class Bench:
 
         out = self.models / tag
         if not (out / "manifest.json").is_file():
-            cap = conf.get("max_iters", self.retrain_cap(samples))
-            conf = {"min_iters": max(read_manifest(self.train_only())["iterations"], cap // 2), **conf,
+            cap = conf["max_iters"] if "max_iters" in conf else self.retrain_cap(samples)
+            conf = {"min_iters": compute.min_iters(cap, read_manifest(self.train_only())["iterations"]), **conf,
                     "max_iters": cap}
             train_set, validation = self.retrain_sets(samples)
             with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:

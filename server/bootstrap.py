@@ -63,7 +63,7 @@ def init_scene(settings: Settings, db: Database, name: str, dataset_dir: Path,
                conf: dict[str, Any] | None = None, progress=None) -> ModelVersionRow:
     """Build the map and the Train-only model of scene ``name`` of a labelled dataset; publish v1."""
     from server.data.scans import load_dataset
-    from server.teacher.teachers import build_map
+    from server.teacher.teachers import MAP_TEACHERS, build_map
     from server.training.train import train_model
 
     conf = {**default_conf, **(conf or {})}
@@ -82,7 +82,7 @@ def init_scene(settings: Settings, db: Database, name: str, dataset_dir: Path,
     scene_dir.mkdir(parents=True, exist_ok=True)
     split_seed = int(conf["train_conf"].get("split_seed", 0))  # one split for the map, S, validation and the gate
     map_path = None
-    if conf["teacher"] in ("hloc", "retrieval"):
+    if conf["teacher"] in MAP_TEACHERS:
         map_path = scene_dir / "teacher-map.npz"
         if not map_path.is_file():
             logger.info("building the teacher map of %s", name)

@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from condo.commands.ml import check_model_options
+from condo.commands.teacher import check_features
 from condo.errors import fail, requires
 from condo.progress import deferred_progress_bar, stage
 from condo.settings import server_settings
@@ -117,7 +118,6 @@ def db_upgrade(revision: str = typer.Argument("head", help="target revision")) -
 
 
 SCENE_NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}"
-MAP_TEACHERS = ("hloc", "retrieval")  # server.bootstrap.init_scene builds their map
 
 
 def check_teacher(kind: str, conf_text: str) -> dict:
@@ -125,7 +125,7 @@ def check_teacher(kind: str, conf_text: str) -> dict:
 
     Teachers that need a map (hloc, retrieval) are only checked by name: their map is built by init."""
     with requires("server"):
-        from server.teacher.teachers import TEACHERS, TeacherError, load_teacher
+        from server.teacher.teachers import MAP_TEACHERS, TEACHERS, TeacherError, load_teacher
 
     if kind not in TEACHERS:
         fail(f"unknown teacher {kind!r}; choose one of {', '.join(TEACHERS)}")
@@ -165,17 +165,14 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
         fail(f"scene name {scene!r}: use letters, digits, '_', '-', '.' (at most 64)")
     check_model_options(arch, backbone, max_iters)
     tconf = check_teacher(teacher, teacher_conf)
-    with requires("server"):
-        from server.teacher.mapping import DEFAULT_FEATURES, FEATURES
-    features = features or DEFAULT_FEATURES
-    if features not in FEATURES:
-        fail(f"unknown features {features!r}; choose one of {', '.join(FEATURES)}")
+    features = check_features(features)
     if not data_dir.is_dir():
         fail(f"{data_dir} is not a directory")
     with requires("server"):
         from server.bootstrap import SceneError, init_scene
         from server.core.db import Database, DatabaseNotAtHead, check_at_head
         from server.data.scans import DatasetError
+        from server.teacher.teachers import MAP_TEACHERS
 
     settings = server_settings()
     _logging("info", settings.log_format)  # init_scene logs each stage (map, Train-only, publish) on stderr

@@ -14,6 +14,18 @@ from condo.progress import console, progress_bar
 EVAL_TEACHERS = ("hloc", "retrieval")
 
 
+def check_features(name: str | None, option: str = "--features") -> str:
+    """The teacher map's features named by ``option``, or the default (`server.teacher.mapping`); exit 2 if
+    unknown."""
+    with requires("server"):
+        from server.teacher.mapping import features_name
+
+    try:
+        return features_name(name)
+    except ValueError as e:
+        fail(f"{option}: {e}")
+
+
 def _load_dataset(data_dir: Path):
     with requires("server"):
         from server.data.scans import DatasetError, load_dataset
@@ -43,6 +55,7 @@ def build_map_command(
         fail(f"--out {out} exists and is not a file")
     if colmap is not None and colmap.exists() and not colmap.is_dir():
         fail(f"--colmap {colmap} exists and is not a directory")
+    features = check_features(features)
     dataset = _load_dataset(data_dir)
     if scene is None and len(dataset.scenes) > 1:
         fail(f"{data_dir} holds scenes {dataset.scenes}: pick one with --scene")
@@ -62,7 +75,7 @@ def build_map_command(
             update(done, total, info)
 
         try:
-            conf = {"include_heldout": include_heldout} | ({"features": features} if features else {})
+            conf = {"include_heldout": include_heldout, "features": features}
             path = build_map(dataset, out, scene=scene, conf=conf, progress=progress, split_seed=seed)
         except (FileNotFoundError, ValueError) as e:
             fail(str(e))

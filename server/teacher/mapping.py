@@ -71,6 +71,13 @@ def feature_conf(name: str) -> dict:
     return FEATURES[name]
 
 
+def features_name(name: str | None) -> str:
+    """``name``, or `DEFAULT_FEATURES` when None; ValueError if no preset has that name."""
+    name = name or DEFAULT_FEATURES
+    feature_conf(name)
+    return name
+
+
 def preset_conf(name: str, overrides: dict | None = None) -> dict:
     """The build conf of features preset ``name`` with ``overrides`` merged per section, e.g.
     ``preset_conf("xfeat", {"features": {"max_keypoints": 2048}})``."""

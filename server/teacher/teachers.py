@@ -196,6 +196,8 @@ def _noisy_gt(map_path, dataset, conf):
     return NoisyGroundTruthTeacher({k: v for k, v in conf.items() if k != "allow_ground_truth"})
 
 
+MAP_TEACHERS = ("hloc", "retrieval")  # the teachers that need a map of the scene (`build_map`)
+
 TEACHERS: dict[str, Callable[[Path | None, Dataset | None, dict], Teacher]] = {
     "hloc": lambda map_path, dataset, conf: HlocTeacher(_need_map("hloc", map_path), conf),
     "retrieval": lambda map_path, dataset, conf: RetrievalTeacher(_need_map("retrieval", map_path), conf),

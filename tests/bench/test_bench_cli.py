@@ -11,7 +11,7 @@ from condo.cli import app
     (["--budgets", "0"], "must be in (0, 10]"),
     (["--sweep", "speed"], "unknown sweep"),
     (["--teachers", "hloc,oracle"], "choose from"),
-    (["--teacher-features", "surf"], "unknown --teacher-features"),
+    (["--teacher-features", "surf"], "--teacher-features: unknown features 'surf'"),
     (["--fractions", "0.1,2"], "must be in (0, 1]"),
     (["--fractions", "ten"], "expected numbers"),
     (["--arch", "resnet"], "unknown arch"),

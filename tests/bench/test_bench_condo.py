@@ -58,6 +58,8 @@ def test_label_quality_is_measured_against_ground_truth(bench_run):
     labels = bench_run[0]["teacher_labels"]
     assert labels["accepted_rate"] == 1.0 and labels["wrong_accepted_rate"] == 0.0
     assert labels["median_m"] == pytest.approx(0.0, abs=1e-6)
+    scans = labels["scans"]  # and per inference scan, whose counts add up to the pooled one
+    assert set(scans) == set(bench_run[0]["teacher_accepted"]) and sum(v["n"] for v in scans.values()) == labels["n"]
 
 
 def test_replay_sweep_reports_every_fraction_and_the_full_buffer_is_the_main_run(bench_run):
