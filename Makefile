@@ -18,8 +18,11 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# One pytest worker per core (2 here), whole modules per worker so a module's fixtures are built once;
+# TEST_WORKERS=0 runs the suite in this process (a debugger, -x on the first failure in order).
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q tests
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 # The client-only install alone (also part of `make test`): package list, size and import time, printed.
 test-install: $(STAMP)

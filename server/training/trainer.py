@@ -7,7 +7,7 @@ Two implementations of the same step (``conf["step"]``, docs/training.md "Step s
 
 * ``"fast"`` (default): the cache keeps each image as a uint8 RGB tensor; jitter and normalisation run as a
   few batched torch ops on the stacked batch (no per-image numpy float copies); multi-tensor (``foreach``)
-  AdamW; denormals flushed;
+  AdamW; denormals flushed during the step;
   glibc's allocator keeps freed activation buffers instead of handing them back to the kernel
   (`keep_freed_memory`); ``conf["compile"]`` optionally wraps the model in ``torch.compile``.
 * ``"reference"``: the original numpy data path (per-image jitter, ``normalize`` per image) and AdamW's
@@ -111,7 +111,6 @@ class Trainer:
         self.forward_model: torch.nn.Module = model  # the DDP wrapper when data-parallel
         self.world_size = 1
         if self.fast:
-            torch.set_flush_denormal(True)
             keep_freed_memory()
             if conf.get("compile"):
                 self.forward_model = torch.compile(model)
@@ -174,6 +173,18 @@ class Trainer:
         return x.contiguous(memory_format=torch.channels_last), t, q
 
     def step(self, samples: Sequence[Sample], lr: float) -> dict[str, float]:
+        """One optimisation step. The fast step flushes denormals while it runs and restores IEEE
+        behaviour after: the flag is the calling thread's processor state, and left on it would change the
+        arithmetic of whatever else runs in the process (a server, a test)."""
+        if not self.fast:
+            return self._step(samples, lr)
+        torch.set_flush_denormal(True)
+        try:
+            return self._step(samples, lr)
+        finally:
+            torch.set_flush_denormal(False)
+
+    def _step(self, samples: Sequence[Sample], lr: float) -> dict[str, float]:
         self.model.train()
         for g in self.optimizer.param_groups:
             g["lr"] = lr

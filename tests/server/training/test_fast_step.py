@@ -51,3 +51,13 @@ def test_the_fast_step_keeps_its_foreach_optimizer_after_loading_a_reference_ste
     before = next(fast.model.parameters()).detach().clone()
     fast.step(samples, 1e-3)
     assert not torch.equal(next(fast.model.parameters()), before)
+
+
+def test_the_fast_step_leaves_subnormal_arithmetic_as_it_found_it(tmp_path):
+    # denormals are flushed during the step only: left on, the flag would change every later float
+    # computation of the process (here: hypothesis refuses to generate floats in a test run after training)
+    tiny = np.array([np.finfo(np.float64).tiny])
+    assert (tiny / 2)[0] > 0
+    fast, samples = _trainer("fast", tmp_path)
+    fast.step(samples, 1e-3)
+    assert (tiny / 2)[0] > 0
