@@ -67,6 +67,9 @@ def command(
     cache: Path = typer.Option(None, "--cache", help="with --calibrate: where the evidence is cached, one JSON "
                                "per condition (default: DATA/teacher-calibration/EXTRACTOR-WxH-everyN)"),
     refresh: bool = typer.Option(False, "--refresh", help="with --calibrate: re-measure, ignoring the cache"),
+    gate: str = typer.Option(None, "--gate", help="with --calibrate: a candidate gate, JSON overrides of the "
+                             "default thresholds (e.g. '{\"max_refine_shift_m\": 0.3}'), reported per condition "
+                             "beside the default gate from the same evidence"),
     query_conf: str = typer.Option(None, "--conf", help="JSON overrides of the hloc query conf, e.g. "
                                    "'{\"features\": {\"max_keypoints\": 1024}}' (the gate stays open)"),
     map_conf: str = typer.Option(None, "--map-conf", help="JSON overrides of the map build conf; the default map "
@@ -102,6 +105,11 @@ def command(
     if calibrate:
         names = names[:1]
     query_conf, map_conf = json_option("--conf", query_conf), json_option("--map-conf", map_conf)
+    gate = json_option("--gate", gate)
+    if gate and not calibrate:
+        fail("--gate is read only with --calibrate")
+    if unknown := sorted(set(gate) - set(label_quality.default_conf)):
+        fail(f"--gate: unknown thresholds {unknown}; known: {sorted(label_quality.default_conf)}")
     tag, qtag = digest_tag(map_conf), digest_tag(query_conf)
     map_files = {n: (map_file if k == 0 and map_file else data_dir / (
         f"teacher-map{tag}.npz" if n == "sift" else f"teacher-map-{n}{tag}.npz")) for k, n in enumerate(names)}
@@ -126,7 +134,7 @@ def command(
         cache = cache or data_dir / "teacher-calibration" / (
             f"{names[0]}-{width}x{height}-every{every}" + (f"-start{start}" if start else "") + tag + qtag)
         return calibrate_command(scene_map, map_file, scans, dataset.intrinsics, every, width, height, negatives,
-                                 cache, wrong_m, wrong_deg, plot, refresh, as_json, query_conf, start)
+                                 cache, wrong_m, wrong_deg, plot, refresh, as_json, query_conf, start, gate)
     with progress_bar(f"hloc teacher ({names[0]})", len(frames)) as update:
         rows = measure(scene_map, frames, dataset.intrinsics, width, height, update, conf=query_conf)
 

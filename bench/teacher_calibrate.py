@@ -189,13 +189,19 @@ def plot_pr(curves: dict[str, dict[str, dict]], path: Path, title: str) -> Path:
 
 
 def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict], wrong_m: float,
-              wrong_deg: float, max_wrong_rate: float = 0.01) -> dict:
-    """The whole report: default gate, leave-one-condition-out, the gate fitted on everything, PR curves."""
+              wrong_deg: float, max_wrong_rate: float = 0.01, candidate: dict | None = None) -> dict:
+    """The whole report: default gate, leave-one-condition-out, the gate fitted on everything, PR curves;
+    with ``candidate`` (overrides of the default thresholds) also that gate's outcome per condition."""
     by_condition = {c: samples(rows, c, wrong_m, wrong_deg) for c, rows in by_condition_rows.items()}
     negatives = samples(negative_rows, "negatives", float("-inf"), float("-inf"))  # every pose is wrong
     everything = label_quality.fit([s for g in by_condition.values() for s in g] + negatives, max_wrong_rate)
     fitted_all = {**label_quality.default_conf, **everything["conf"]}
     curves = {c: {name: pr_curve(g, fn) for name, fn in SCORES.items()} for c, g in by_condition.items()}
+    extra = {}
+    if candidate:
+        gate = {**label_quality.default_conf, **candidate}
+        extra["candidate_gate"] = {"conf": candidate, "outcome": {c: outcome(g, gate) for c, g in by_condition.items()}
+                                   | {"negatives": outcome(negatives, gate)}}
     return {
         "wrong_threshold_m": wrong_m, "wrong_threshold_deg": wrong_deg, "max_wrong_rate": max_wrong_rate,
         "default_gate": {c: outcome(g, label_quality.default_conf) for c, g in by_condition.items()}
@@ -204,6 +210,7 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
         "fitted_on_all": {"conf": everything["conf"], "feasible": everything["feasible"],
                           "outcome": {c: outcome(g, fitted_all) for c, g in by_condition.items()}
                           | {"negatives": outcome(negatives, fitted_all)}},
+        **extra,
         "pr": curves,
     }
 
@@ -214,12 +221,12 @@ SHORT = {"min_inliers": "inliers>=", "min_inlier_ratio": "ratio>=", "max_positio
 
 def short(conf: dict) -> str:
     """Thresholds in a table cell: only those that are on."""
-    return " ".join(f"{SHORT[k]}{v:g}" for k, v in conf.items() if v)
+    return " ".join(f"{SHORT.get(k, k + '=')}{v:g}" for k, v in conf.items() if v)
 
 
 def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int, height: int, negatives: int,
             cache_dir: Path, wrong_m: float, wrong_deg: float, plot: Path | None, refresh: bool,
-            as_json: bool, conf: dict | None = None, start: int = 0) -> None:
+            as_json: bool, conf: dict | None = None, start: int = 0, candidate: dict | None = None) -> None:
     """`condo bench teacher --calibrate`: record (or reuse), fit, report, plot."""
     import typer
 
@@ -234,7 +241,7 @@ def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int
 
         by_condition, negative_rows = record(scene_map, map_file, scans, every, intrinsics, width, height,
                                              negatives, cache_dir, refresh, progress, conf, start)
-    report = calibrate(by_condition, negative_rows, wrong_m, wrong_deg)
+    report = calibrate(by_condition, negative_rows, wrong_m, wrong_deg, candidate=candidate)
     plot = plot or cache_dir / "teacher-gate-pr.png"
     plot_pr(report["pr"], plot, f"label gate precision / recall per condition ({Path(map_file).name}, "
                                 f"{width}x{height}, every {every}; wrong > {wrong_m:.3f} m or {wrong_deg:g}°)")
@@ -260,6 +267,15 @@ def command(scene_map, map_file: Path, scans, intrinsics, every: int, width: int
                   f"{r['negatives']['accepted']} / {r['negatives']['n']}",
                   f"{100 * a['accepted_rate']:.1f} % / {a['wrong']} ({short(r['fitted_on_itself']['conf'])})")
     console.print(t)
+    if candidate:
+        t = Table(title=f"the default gate and the candidate ({short(candidate)}) on the same evidence")
+        for col in ("condition", "default: accepted / wrong", "candidate: accepted / wrong"):
+            t.add_column(col)
+        for c, o in report["candidate_gate"]["outcome"].items():
+            d = report["default_gate"][c]
+            t.add_row(c, *(f"{100 * x['accepted_rate']:.1f} % / {x['wrong']} ({100 * x['wrong_accepted_rate']:.1f} %)"
+                           for x in (d, o)))
+        console.print(t)
     fitted = report["fitted_on_all"]
     console.print(f"fitted on all conditions: {fitted['conf']}" + ("" if fitted["feasible"] else " (infeasible)"))
     t = Table(title="one score swept alone: average precision / recall at precision >= 0.99 (recall: right "

@@ -1,5 +1,5 @@
-"""`condo bench teacher --conf / --map-conf / --start` (issue 15): overrides are JSON objects and the first frame is
-not negative; anything else exits 2 with a message before a map is built or a query is run."""
+"""`condo bench teacher --conf / --map-conf / --start / --gate` (issue 15): overrides are JSON objects, the
+first frame is not negative; anything else exits 2 with a message before a map is built or a query is run."""
 
 import pytest
 from typer.testing import CliRunner
@@ -12,6 +12,7 @@ from condo.cli import app
     (["--conf", "[1, 2]"], "--conf: expected a JSON object"),
     (["--map-conf", "512"], "--map-conf: expected a JSON object"),
     (["--start", "-1"], "--start must be at least 0"),
+    (["--gate", '{"min_inliers": 30}'], "--gate is read only with --calibrate"),
 ])
 def test_bad_overrides_exit_2_with_a_message(smoke_dataset, args, message):
     before = sorted(p.name for p in smoke_dataset.iterdir())

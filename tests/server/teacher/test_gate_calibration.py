@@ -99,3 +99,26 @@ def test_a_night_frame_is_labelled_right_by_the_default_teacher_and_rejected_by_
             if error_m <= wrong_m and error_deg <= 2.0:
                 right.append(frame.index)
     assert right, "no night frame of smoke is labelled right by the default teacher"
+
+
+def test_a_candidate_gate_is_reported_per_condition_from_the_same_evidence(report, smoke_dir, smoke_map):
+    candidate = {"min_inliers": 60, "max_refine_shift_m": 0.3}
+    again = calibrate(smoke_dir, smoke_map, report["cache"], "--gate", json.dumps(candidate))
+    assert {k: v for k, v in again.items() if k != "candidate_gate"} == report  # the cached evidence, reused
+    block = again["candidate_gate"]
+    assert block["conf"] == candidate and set(block["outcome"]) == {*report["default_gate"]}
+    for condition, default in report["default_gate"].items():
+        stricter = block["outcome"][condition]
+        assert stricter["n"] == default["n"] and stricter["accepted"] <= default["accepted"]
+
+
+@pytest.mark.parametrize("gate, message", [
+    ('{"min_inliers": 60', "--gate: not JSON"),
+    ('{"max_shift": 0.3}', "--gate: unknown thresholds ['max_shift']"),
+])
+def test_a_bad_candidate_gate_exits_2_before_any_query(smoke_dir, smoke_map, tmp_path, gate, message):
+    result = CliRunner().invoke(app, ["bench", "teacher", "--data", str(smoke_dir), "--map", str(smoke_map),
+                                      "--features", "sift", "--calibrate", "--cache", str(tmp_path / "c"),
+                                      "--gate", gate])
+    assert result.exit_code == 2 and message in result.output
+    assert not (tmp_path / "c").exists()
