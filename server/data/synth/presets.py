@@ -66,17 +66,15 @@ PRESETS: dict[str, dict] = {
             _night("smoke", {"coverage": 0.15, "lane_offset_m": 0.4, "yaw_offset_deg": -5, "start_frac": 0.06},
                    SMOKE_NIGHT_FRAMES)],
     },
-    # demo: the two spring training scans and two inference scans, night first (Train-only fails there; the
-    # SIFT teacher labels ~70 % of it) then winter snow + billboard; 4 scans keep `make demo` within 10 min
-    # with a Train-only model trained to convergence (docs/demo.md)
+    # demo: the two spring training scans and two inference scans, heavy snow first (Train-only fails there,
+    # ~15 m), then night (street lights: the condition SIFT cannot label); 4 scans keep `make demo` within
+    # 10 min with a Train-only model trained to convergence (docs/demo.md: the orders and scans measured)
     "demo": {
         "scenes": {"demo": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},
         "scans": _partial_loop("demo", 96, lane_offset_m=0.6)[:2] + [
+            _heavy_snow("demo", {"coverage": 0.4, "lane_offset_m": 1.0, "yaw_offset_deg": -8, "start_frac": 0.004},
+                        96),
             _night("demo", {"coverage": 0.4, "lane_offset_m": 0.4, "yaw_offset_deg": -5, "start_frac": 0.002}, 96),
-            ("demo", _scan("inference", C(season="winter", weather="snow", sun_elevation_deg=25, occluders=6,
-                                     construction=["billboard"]),
-                           {"coverage": 0.4, "lane_offset_m": 1.0, "yaw_offset_deg": -8, "start_frac": 0.004},
-                           "winter, snow, occluders, billboard", 96)),
         ],
     },
     "office-loop": {
