@@ -9,6 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from session import once_per_session
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -27,17 +28,23 @@ def _generator_fingerprint() -> str:
 
 @pytest.fixture(scope="session")
 def smoke_dataset(request) -> Path:
-    """The smoke preset (seed 0), generated once per generator version into pytest's cache."""
+    """The smoke preset (seed 0), generated once per generator version into pytest's cache. The test workers
+    (pytest-xdist) share that cache: the first one to take the lock file generates, the others wait on it and
+    then read the finished directory."""
+    import fcntl
+
     from server.data.synth import generate
 
     cache = Path(request.config.cache.mkdir(f"condo-smoke-{_generator_fingerprint()}"))
     final = cache / "smoke"
-    if not (final / "condo.json").is_file():
-        partial = cache / "partial"
-        shutil.rmtree(partial, ignore_errors=True)
-        generate("smoke", partial, seed=0)
-        shutil.rmtree(final, ignore_errors=True)
-        partial.rename(final)
+    with open(cache / "generate.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file is closed, also if this worker dies
+        if not (final / "condo.json").is_file():
+            partial = cache / "partial"
+            shutil.rmtree(partial, ignore_errors=True)
+            generate("smoke", partial, seed=0)
+            shutil.rmtree(final, ignore_errors=True)
+            partial.rename(final)
     return final
 
 
@@ -47,9 +54,10 @@ def smoke_checkpoint(tmp_path_factory, smoke_dataset) -> Path:
     from server.data.scans import load_dataset
     from server.training.train import train_model
 
-    out = tmp_path_factory.mktemp("smoke-ckpt") / "v1"
-    train_model(load_dataset(smoke_dataset), "posenet", out, SMOKE_TRAIN_CONF)
-    return out
+    def build(path: Path) -> None:
+        train_model(load_dataset(smoke_dataset), "posenet", path / "v1", SMOKE_TRAIN_CONF)
+
+    return once_per_session(tmp_path_factory, "smoke-ckpt", build) / "v1"
 
 
 @pytest.fixture(scope="session")
@@ -59,14 +67,15 @@ def bootstrapped(tmp_path_factory, smoke_dataset) -> Path:
     `obs_helpers`)."""
     from processes import condo, condo_env
 
-    data_dir = tmp_path_factory.mktemp("bootstrapped") / "data"
-    env = condo_env(data_dir, "client-bootstrap", "admin-bootstrap")  # tokens live in the env, not the dir
-    condo("db", "upgrade", env=env)
-    # SIFT, half the default teacher's CPU per label: these tests are about the server, not the teacher
-    out = condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet", "--max-iters", "30",
-                "--features", "sift", env=env)
-    assert "published version 1" in out.stdout
-    return data_dir
+    def build(path: Path) -> None:
+        env = condo_env(path / "data", "client-bootstrap", "admin-bootstrap")  # tokens live in the env
+        condo("db", "upgrade", env=env)
+        # SIFT, half the default teacher's CPU per label: these tests are about the server, not the teacher
+        out = condo("scene", "init", "smoke", str(smoke_dataset), "--arch", "posenet", "--max-iters", "30",
+                    "--features", "sift", env=env)
+        assert "published version 1" in out.stdout
+
+    return once_per_session(tmp_path_factory, "bootstrapped", build) / "data"
 
 
 @pytest.fixture(scope="session")

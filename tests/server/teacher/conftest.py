@@ -15,6 +15,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+from session import once_per_session  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from server.data.scans import Dataset, load_dataset, split  # noqa: E402
@@ -34,12 +35,7 @@ def smoke(smoke_dir) -> Dataset:
 @pytest.fixture(scope="session")
 def smoke_map(smoke_dir, tmp_path_factory) -> Path:
     """The smoke map with SIFT features (`build-map --features sift`; the default is xfeat+sift)."""
-    from condo.cli import app
-
-    out = tmp_path_factory.mktemp("map") / "smoke.npz"
-    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out), "--features", "sift"])
-    assert result.exit_code == 0, result.output
-    return out
+    return _build_map(smoke_dir, tmp_path_factory, "sift")
 
 
 @pytest.fixture(scope="session")
@@ -49,13 +45,15 @@ def heldout_frames(smoke):
 
 
 def _build_map(smoke_dir: Path, tmp_path_factory, features: str | None) -> Path:
+    """`condo teacher build-map` once per session (shared by the test workers: tests/conftest.py)."""
     from condo.cli import app
 
-    out = tmp_path_factory.mktemp("map-" + (features or "default").replace("+", "-")) / "smoke.npz"
-    result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(out),
-                                      *(["--features", features] if features else [])])
-    assert result.exit_code == 0, result.output
-    return out
+    def build(path: Path) -> None:
+        result = CliRunner().invoke(app, ["teacher", "build-map", str(smoke_dir), "--out", str(path / "smoke.npz"),
+                                          *(["--features", features] if features else [])])
+        assert result.exit_code == 0, result.output
+
+    return once_per_session(tmp_path_factory, "map-" + (features or "default").replace("+", "-"), build) / "smoke.npz"
 
 
 @pytest.fixture(scope="session")
