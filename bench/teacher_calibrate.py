@@ -197,12 +197,7 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
     everything = label_quality.fit([s for g in by_condition.values() for s in g] + negatives, max_wrong_rate)
     fitted_all = {**label_quality.default_conf, **everything["conf"]}
     curves = {c: {name: pr_curve(g, fn) for name, fn in SCORES.items()} for c, g in by_condition.items()}
-    extra = {}
-    if candidate:
-        gate = {**label_quality.default_conf, **candidate}
-        extra["candidate_gate"] = {"conf": candidate, "outcome": {c: outcome(g, gate) for c, g in by_condition.items()}
-                                   | {"negatives": outcome(negatives, gate)}}
-    return {
+    report = {
         "wrong_threshold_m": wrong_m, "wrong_threshold_deg": wrong_deg, "max_wrong_rate": max_wrong_rate,
         "default_gate": {c: outcome(g, label_quality.default_conf) for c, g in by_condition.items()}
         | {"negatives": outcome(negatives, label_quality.default_conf)},
@@ -210,9 +205,13 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
         "fitted_on_all": {"conf": everything["conf"], "feasible": everything["feasible"],
                           "outcome": {c: outcome(g, fitted_all) for c, g in by_condition.items()}
                           | {"negatives": outcome(negatives, fitted_all)}},
-        **extra,
         "pr": curves,
     }
+    if candidate:
+        gate = {**label_quality.default_conf, **candidate}
+        report["candidate_gate"] = {"conf": candidate, "outcome": {c: outcome(g, gate) for c, g in by_condition.items()}
+                                    | {"negatives": outcome(negatives, gate)}}
+    return report
 
 
 SHORT = {"min_inliers": "inliers>=", "min_inlier_ratio": "ratio>=", "max_position_std_m": "std<=",

@@ -9,7 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from session import once_per_session
+from session import built_once, once_per_session
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -28,24 +28,12 @@ def _generator_fingerprint() -> str:
 
 @pytest.fixture(scope="session")
 def smoke_dataset(request) -> Path:
-    """The smoke preset (seed 0), generated once per generator version into pytest's cache. The test workers
-    (pytest-xdist) share that cache: the first one to take the lock file generates, the others wait on it and
-    then read the finished directory."""
-    import fcntl
-
+    """The smoke preset (seed 0), generated once per generator version into pytest's cache, which the test
+    workers share (`session.built_once`)."""
     from server.data.synth import generate
 
     cache = Path(request.config.cache.mkdir(f"condo-smoke-{_generator_fingerprint()}"))
-    final = cache / "smoke"
-    with open(cache / "generate.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file is closed, also if this worker dies
-        if not (final / "condo.json").is_file():
-            partial = cache / "partial"
-            shutil.rmtree(partial, ignore_errors=True)
-            generate("smoke", partial, seed=0)
-            shutil.rmtree(final, ignore_errors=True)
-            partial.rename(final)
-    return final
+    return built_once(cache / "smoke", lambda path: generate("smoke", path, seed=0))
 
 
 @pytest.fixture(scope="session")

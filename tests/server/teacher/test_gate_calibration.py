@@ -110,6 +110,8 @@ def test_a_candidate_gate_is_reported_per_condition_from_the_same_evidence(repor
     for condition, default in report["default_gate"].items():
         stricter = block["outcome"][condition]
         assert stricter["n"] == default["n"] and stricter["accepted"] <= default["accepted"]
+    # and it is the candidate's thresholds that were applied: 60 inliers reject frames the default's 25 keep
+    assert any(block["outcome"][c]["accepted"] < d["accepted"] for c, d in report["default_gate"].items())
 
 
 @pytest.mark.parametrize("gate, message", [
