@@ -10,6 +10,10 @@ from-scratch model carries a ``converged`` flag, next to the paper's compute com
 Sweeps (``--sweep``): ``budget`` (1, 1/2, 1/4, 1/8, 1/100 of the budget, ConDo vs Re-train with GT at
 equal iterations: paper Table 4), ``teacher`` (hloc, retrieval, noisy-gt, gt: Table 5) and ``replay``
 (a fixed-size reservoir of 10/25/50/100 % of all data the run will have seen: Fig. 6).
+
+``--stage NAME`` builds one stage of the main table (and what it needs) and stops: two commands on one
+``--work``, e.g. ``--stage condo`` and ``--stage retrain_gt`` once Train-only exists, train on both cores; the
+full command then reads both from the cache. A stage is built once even when two commands ask for it.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ PRESETS = ("office-loop", "neighborhood", "pose-change", "demo", "smoke")
 BUDGETS = (1.0, 0.5, 0.25, 0.125, 0.01)
 TEACHERS = ("hloc", "retrieval", "noisy-gt", "gt")
 REPLAY_FRACTIONS = (0.1, 0.25, 0.5, 1.0)
+STAGES = ("train_only", "labels", "condo", "retrain_gt", "retrain_teacher")
 
 
 def _number_list(option: str, text: str, upper: float, example: str) -> list[float]:
@@ -119,6 +124,29 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
     return result
 
 
+def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
+    """Build one stage of the main table (`STAGES`), with what it needs, from the cache where it can; what it
+    made (``seconds``: only what this command trained or labelled)."""
+    from shared.checkpoint import read_manifest
+
+    out: dict[str, Any] = {"seed": bench.seed, "stage": stage}
+    if stage == "train_only":
+        path = bench.train_only()
+    elif stage == "labels":
+        out["teacher_labels"] = bench.label_quality(teacher)
+        return out
+    elif stage == "condo":
+        path = bench.condo(teacher)["final"]
+    elif stage == "retrain_gt":
+        path = bench.retrain("retrain_gt", bench.ground_truth_after(), {})
+    else:
+        pool = [x for scan_labels in bench.teacher_labels(teacher).values() for x in scan_labels]
+        path = bench.retrain(f"retrain_teacher-{bench.teacher_key(teacher)}", bench.labelled() + pool, {})
+    manifest = read_manifest(path)
+    return out | {"checkpoint": str(path), "iterations": manifest["iterations"],
+                  "iterations_run": manifest.get("iterations_run", manifest["iterations"])}
+
+
 def command(
     preset: str = typer.Option("office-loop", help="synthetic preset: " + " | ".join(PRESETS)),
     arch: str = typer.Option("posenet", help="posenet | posetransformer"),
@@ -147,6 +175,8 @@ def command(
                                              "counting their iterations by the budget rule"),
     seeds: str = typer.Option(None, "--seeds", help="several seeds, comma-separated (e.g. 0,1): the main "
                                                     "table per seed, then mean and spread; overrides --seed"),
+    stage: str = typer.Option(None, "--stage", help="build only this stage of the main table (and what it "
+                                                    "needs), e.g. one per core: " + " | ".join(STAGES)),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train-only vs ConDo vs Re-train with GT on held-out frames (paper Tables 1-2), with plots."""
@@ -158,6 +188,10 @@ def command(
         fail(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     if sweep not in (None, "budget", "teacher", "replay"):
         fail(f"unknown sweep {sweep!r}; choose budget, teacher or replay")
+    if stage is not None and stage not in STAGES:
+        fail(f"unknown stage {stage!r}; choose one of {', '.join(STAGES)}")
+    if stage is not None and sweep is not None:
+        fail("--stage builds one stage of the main table; run --sweep without --stage")
     from server.teacher.mapping import features_name  # cv2 and pycolmap: not at CLI start-up
 
     try:
@@ -189,12 +223,24 @@ def command(
         bench = Bench(data_dir, setting_dir(work, name, s), arch, s,
                       {"max_iters": max_iters, "backbone": backbone, "threads": threads,
                        "batch_size": batch_size}, quiet=False, teacher_features=teacher_features)
+        if stage is not None:
+            done = {"preset": name, "arch": arch} | stage_only(bench, stage, teacher)
+            results.append(done | {"seconds": {**bench.seconds, "total": round(time.time() - started, 1)}})
+            continue
         result = {"preset": name, "arch": arch} | measure(bench, teacher, retrain_teacher, train_iterated)
         if sweep is not None:
             result.update(sweeps.run(bench, sweep, teacher, multipliers, sweep_teachers, replay_fractions))
         result["seconds"] = {**bench.seconds, "total": round(time.time() - started, 1)}
         (bench.models / "result.json").write_text(json.dumps(result, indent=2))
         results.append(result)
+    if stage is not None:
+        if as_json:
+            typer.echo(json.dumps(results[0] if len(results) == 1 else results, indent=2))
+        for done in [] if as_json else results:
+            typer.echo(f"seed {done['seed']}: stage {stage} built" + (
+                f": {done['checkpoint']} (best of {done['iterations_run']} iterations: {done['iterations']})"
+                if "checkpoint" in done else ""))
+        return
     out = results[0] if len(results) == 1 else report.over_seeds(results)
     if as_json:
         typer.echo(json.dumps(out, indent=2))

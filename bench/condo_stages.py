@@ -3,14 +3,18 @@ ConDo's rounds over the reveal schedule and the from-scratch Re-trains (`Bench`)
 
 A rerun with the same settings only redoes what is missing, so a sweep reuses the Train-only model, the map
 and the labels. The cache is keyed by names (arch, backbone, cap, teacher, budget, fraction) and by
-`PROTOCOL`, not by the full training conf.
+`PROTOCOL`, not by the full training conf. Each stage checks and fills its cache under an exclusive lock
+(`built`), so two commands on one ``--work`` (``--stage``, one per core) never train the same stage twice:
+the second waits for the first and reads its result.
 """
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import json
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -32,6 +36,19 @@ PROTOCOL = 4
 def setting_dir(work: Path, data_name: str, seed: int) -> Path:
     """The cache of one dataset and seed: its map and labels, and one folder per model setting."""
     return work / f"{data_name}-seed{seed}-p{PROTOCOL}"
+
+
+@contextmanager
+def built(path: Path) -> Iterator[bool]:
+    """Whether the stage cached at ``path`` (a stage's directory, whose ``manifest.json`` marks it finished, or
+    a cache file) is already there, asked and answered under an exclusive lock on ``PATH.lock``: the caller
+    builds it inside the ``with`` when it is not. The lock is released when the process ends, so a stage torn
+    by a killed command is built again by the next one (the marker is written last)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    marker = path / "manifest.json" if path.suffix == "" else path
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield marker.is_file()
 
 
 class Bench:
@@ -119,12 +136,14 @@ class Bench:
         from server.training.train import train_model
 
         out = self.models / "train_only"
-        if not (out / "manifest.json").is_file():
-            with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"), not self.quiet) as update:
-                conf = {"min_iters": compute.min_iters(self.train_conf["max_iters"]), **self.train_conf,
-                        "scene": self.scenes()[0]}  # later scenes are new scenes
-                with self.timer("train_only"):
-                    train_model(self.dataset, self.arch, out, conf, update)
+        with built(out) as done:
+            if not done:
+                with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"),
+                                  not self.quiet) as update:
+                    conf = {"min_iters": compute.min_iters(self.train_conf["max_iters"]), **self.train_conf,
+                            "scene": self.scenes()[0]}  # later scenes are new scenes
+                    with self.timer("train_only"):
+                        train_model(self.dataset, self.arch, out, conf, update)
         return out
 
     def teacher_labels(self, teacher: str) -> dict[str, list]:
@@ -155,34 +174,41 @@ class Bench:
     @functools.cache  # noqa: B019  (one Bench per command; the rows are read once per teacher)
     def teacher_rows(self, teacher: str) -> dict[str, list[dict]]:
         """`evaluate_teacher`'s rows per inference scan: the labels and, against ground truth, their quality."""
+        cache = self.work / f"labels-{self.teacher_key(teacher)}.json"
+        with built(cache) as done:
+            if not done:
+                self._label(teacher, cache)
+        return json.loads(cache.read_text())
+
+    def _label(self, teacher: str, cache: Path) -> None:
+        """Label every inference scan's learnable frames with ``teacher`` (its map built first) into ``cache``."""
         from server.teacher.accuracy import evaluate_teacher
         from server.teacher.teachers import MAP_TEACHERS, build_map, load_teacher
+        from shared.durable import atomic_write
 
         key = self.teacher_key(teacher)
-        cache = self.work / f"labels-{key}.json"
-        if not cache.is_file():
-            rows: dict[str, list] = {}
-            for scene in self.scenes():
-                teacher_conf = {"allow_ground_truth": True} if "gt" in teacher else {}
-                if teacher == "noisy-gt":
-                    teacher_conf.update(NOISY_GT)
-                map_path = None
-                if teacher in MAP_TEACHERS:
-                    map_path = self.map_path(scene)
-                    if not map_path.is_file():
+        rows: dict[str, list] = {}
+        for scene in self.scenes():
+            teacher_conf = {"allow_ground_truth": True} if "gt" in teacher else {}
+            if teacher == "noisy-gt":
+                teacher_conf.update(NOISY_GT)
+            map_path = None
+            if teacher in MAP_TEACHERS:
+                map_path = self.map_path(scene)
+                with built(map_path) as done:
+                    if not done:
                         with progress_bar(f"map {scene}", None, not self.quiet) as update, self.timer("map"):
                             build_map(self.dataset, map_path, scene, {"features": self.teacher_features},
                                       progress=update, split_seed=self.seed)
-                model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
-                for scan in [s for s in self.inference_scans() if s.scene == scene]:
-                    learn = self.split.revealed_of(scan.name)
-                    with progress_bar(f"label {scan.name} ({key})", len(learn), not self.quiet) as update:
-                        with self.timer("teacher"):
-                            summary = evaluate_teacher(model, learn, self.dataset.intrinsics,
-                                                       self.dataset.scene_extent_m[scene], progress=update)
-                    rows[scan.name] = summary["rows"]
-            cache.write_text(json.dumps(rows))
-        return json.loads(cache.read_text())
+            model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
+            for scan in [s for s in self.inference_scans() if s.scene == scene]:
+                learn = self.split.revealed_of(scan.name)
+                with progress_bar(f"label {scan.name} ({key})", len(learn), not self.quiet) as update:
+                    with self.timer("teacher"):
+                        summary = evaluate_teacher(model, learn, self.dataset.intrinsics,
+                                                   self.dataset.scene_extent_m[scene], progress=update)
+                rows[scan.name] = summary["rows"]
+        atomic_write(cache, json.dumps(rows).encode())
 
     def evaluate(self, ckpt: Path) -> dict:
         """Held-out errors pooled over the scenes the checkpoint has a head for."""
@@ -233,12 +259,13 @@ class Bench:
             else:
                 pool = pool + new
                 data, extra = labelled, pool
-            if not (out / "manifest.json").is_file():
-                with progress_bar(f"ConDo {tag} round {k} ({name})", None, not self.quiet) as update:
-                    conf = {"budget_multiplier": multiplier, "seed": self.seed + k,
-                            "threads": self.train_conf.get("threads", 1)}
-                    with self.timer(tag):
-                        run_round(parent, data, extra, num_new, out, conf, update)
+            with built(out) as done:
+                if not done:
+                    with progress_bar(f"ConDo {tag} round {k} ({name})", None, not self.quiet) as update:
+                        conf = {"budget_multiplier": multiplier, "seed": self.seed + k,
+                                "threads": self.train_conf.get("threads", 1)}
+                        with self.timer(tag):
+                            run_round(parent, data, extra, num_new, out, conf, update)
             rounds.append({"round": k, "scan": name, "num_new": num_new, "num_labels": len(new),
                            "num_samples": len(data) + len(extra), "checkpoint": out,
                            "iterations": read_manifest(out)["iterations"], "evaluation": self.evaluate(out)})
@@ -277,14 +304,16 @@ class Bench:
         from shared.checkpoint import read_manifest
 
         out = self.models / tag
-        if not (out / "manifest.json").is_file():
-            cap = conf["max_iters"] if "max_iters" in conf else self.retrain_cap(samples)
-            conf = {"min_iters": compute.min_iters(cap, read_manifest(self.train_only())["iterations"]), **conf,
-                    "max_iters": cap}
-            train_set, validation = self.retrain_sets(samples)
-            with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:
-                with self.timer(tag):
-                    train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch}, update)
+        floor = read_manifest(self.train_only())["iterations"]  # Train-only first: never under this stage's lock
+        with built(out) as done:
+            if not done:
+                cap = conf["max_iters"] if "max_iters" in conf else self.retrain_cap(samples)
+                conf = {"min_iters": compute.min_iters(cap, floor), **conf, "max_iters": cap}
+                train_set, validation = self.retrain_sets(samples)
+                with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:
+                    with self.timer(tag):
+                        train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch},
+                                      update)
         return out
 
     def ground_truth_pool(self) -> list:

@@ -7,6 +7,8 @@ budget rule's iteration counts do not depend on the batch: b is measured in samp
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,6 +17,7 @@ from typer.testing import CliRunner
 from condo.cli import app
 from shared.checkpoint import read_manifest
 
+REPO = Path(__file__).resolve().parents[2]
 ERRORS = {"median_m", "median_deg", "mean_m", "mean_deg"}
 BATCH, CAP = 8, 20  # batch and Train-only iteration cap of every run here
 
@@ -204,5 +207,42 @@ def test_seeds_run_the_main_table_per_seed_and_report_mean_and_spread(bench_run,
 @pytest.mark.parametrize("args, message", [(["--seeds", "0,x"], "expected integers"),
                                            (["--seeds", "1,1"], "distinct")])
 def test_bad_seeds_exit_2_with_a_message(tmp_path, args, message):
+    result = CliRunner().invoke(app, ["bench", "condo", "--work", str(tmp_path), *args])
+    assert result.exit_code == 2 and message in result.output
+
+
+def test_a_stage_alone_builds_what_it_needs_and_no_more(smoke_dataset, tmp_path):
+    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt", "--max-iters", str(CAP),
+            "--batch-size", str(BATCH), "--work", str(tmp_path), "--json"]
+    result = CliRunner().invoke(app, [*args, "--stage", "retrain_gt"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    models = Path(out["checkpoint"]).parent
+    assert out["stage"] == "retrain_gt" and read_manifest(Path(out["checkpoint"]))["iterations"] == out["iterations"]
+    assert sorted(p.name for p in models.iterdir() if p.is_dir()) == ["retrain_gt", "train_only"]  # no rounds
+    assert set(out["seconds"]) == {"train_only", "retrain_gt", "total"}
+    full = CliRunner().invoke(app, args)
+    assert full.exit_code == 0, full.output
+    seconds = json.loads(full.stdout)["seconds"]
+    assert "condo-gt" in seconds and "retrain_gt" not in seconds and "train_only" not in seconds  # from the cache
+
+
+def test_two_commands_on_one_work_dir_build_a_stage_once(smoke_dataset, tmp_path):
+    # two real processes asking for the same missing stage at once: one trains it, the other waits for its lock
+    args = [sys.executable, "-m", "condo.cli", "bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt",
+            "--max-iters", "60", "--batch-size", str(BATCH), "--work", str(tmp_path), "--stage", "train_only",
+            "--json"]
+    procs = [subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in outs]
+    results = [json.loads(out) for out, _ in outs]
+    assert results[0]["checkpoint"] == results[1]["checkpoint"]
+    assert sum("train_only" in r["seconds"] for r in results) == 1  # trained by exactly one of them
+
+
+@pytest.mark.parametrize("args, message", [(["--stage", "rounds"], "unknown stage"),
+                                           (["--stage", "condo", "--sweep", "budget"], "without --stage")])
+def test_bad_stage_options_exit_2_with_a_message(tmp_path, args, message):
     result = CliRunner().invoke(app, ["bench", "condo", "--work", str(tmp_path), *args])
     assert result.exit_code == 2 and message in result.output
