@@ -113,6 +113,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
         "cap": {name: m["train_conf"]["max_iters"] for name, m in scratch.items()},
         "total": {"condo": result["compute"]["condo"], "retrain_iterated": result["compute"]["retrain_iterated"]}}
     result["converged"] = {name: compute.converged(m) for name, m in scratch.items()}
+    result["lr_at_best"] = {name: compute.lr_at_best(m) for name, m in scratch.items()}
     result["improvement"] = _ratio(result["train_only"], result["condo"])
     if len(bench.scenes()) > 1:
         result["scenes"] = scenes_.table(bench, condo, retrain_gt)

@@ -10,6 +10,10 @@ paper's compute comparison (ConDo's rounds next to iterated re-training).
   (docs/evaluation.md).
 - **Converged**: a from-scratch model whose best checkpoint is within 10 % of its cap may have been cut
   short by the cap; the bench flags it (``converged: false``) instead of calling it an upper bound.
+- **The learning rate at the best checkpoint** (``lr_at_best``, a fraction of the base rate) says how far the
+  cosine had annealed where early stopping took the model: 0.05 at the cap. A Re-train stopped just past its
+  floor (half a cap twice Train-only's) was taken at about half the base rate, where Train-only, stopped
+  near its cap, was taken annealed; the flag makes that visible beside ``converged``.
 - **Iterated re-training** is what a deployment without ConDo would pay: after every revealed scan, a
   converged Re-train from scratch on everything revealed so far, its iterations by the same rule.
 """
@@ -37,6 +41,14 @@ def converged(manifest: dict[str, Any]) -> bool:
     """Whether a from-scratch training's best checkpoint came clearly before its iteration cap."""
     cap = manifest["train_conf"]["max_iters"]
     return manifest["iterations"] < (1 - NEAR_CAP) * cap
+
+
+def lr_at_best(manifest: dict[str, Any]) -> float:
+    """The learning rate of a from-scratch training at its best checkpoint, as a fraction of its base rate."""
+    from server.training.trainer import lr_at
+
+    conf = manifest["train_conf"]
+    return round(lr_at(manifest["iterations"], conf["max_iters"], 1.0, conf["warmup_iters"]), 3)
 
 
 def comparison(rounds: list[dict], retrain_iterations: list[int], trained: bool) -> dict[str, Any]:

@@ -164,6 +164,17 @@ def test_every_from_scratch_model_carries_a_converged_flag_by_its_best_checkpoin
     assert result["converged"]["train_only"] is False  # 20 iterations: its best is at (or near) the cap
 
 
+def test_every_from_scratch_model_reports_the_learning_rate_at_its_best_checkpoint(bench_run):
+    from server.training.trainer import lr_at
+
+    result, work, _, _ = bench_run
+    for name in ("train_only", "retrain_gt", "retrain_teacher"):
+        manifest = read_manifest(next(work.glob(f"*/*/{name}*/manifest.json")).parent)
+        conf = manifest["train_conf"]
+        expected = lr_at(manifest["iterations"], conf["max_iters"], conf["lr"], conf["warmup_iters"]) / conf["lr"]
+        assert result["lr_at_best"][name] == pytest.approx(expected, abs=1e-3) and 0.05 <= expected <= 1
+
+
 def test_retrain_with_gt_is_capped_by_the_budget_rule_on_s_and_delta(bench_run, smoke_dataset):
     from bench.condo import Bench, setting_dir
 
