@@ -5,9 +5,10 @@ paper's compute comparison (ConDo's rounds next to iterated re-training).
   Train-only's manifest: iterations to converge per labelled image), and never below Train-only's own
   convergence point (more data should not need fewer iterations). Early stopping ends it as it ends
   Train-only, with that point as its floor.
-- **Early stopping waits for half the cap** (protocol 4), for Train-only and every Re-train alike: the
-  learning rate follows a cosine over the cap, so a model stopped in its first half has not annealed
-  (docs/evaluation.md).
+- **Early stopping waits until the learning rate has annealed** to ``ANNEALED`` of its base rate (about 74 %
+  of the cap), for Train-only and every Re-train alike: the learning rate follows a cosine over the cap, so
+  a model stopped before that was taken at a high rate. Protocol 4 waited for half the cap, which let a
+  Re-train with twice Train-only's cap stop just past it at half the base rate (docs/evaluation.md).
 - **Converged**: a from-scratch model whose best checkpoint is within 10 % of its cap may have been cut
   short by the cap; the bench flags it (``converged: false``) instead of calling it an upper bound.
 - **The learning rate at the best checkpoint** (``lr_at_best``, a fraction of the base rate) says how far the
@@ -24,6 +25,7 @@ import math
 from typing import Any
 
 NEAR_CAP = 0.1  # a best checkpoint within this fraction of the cap: not shown to have converged
+ANNEALED = 0.2  # early stopping waits until the learning rate has decayed to this fraction of its base rate
 
 
 def retrain_cap(budget_b: float, num_samples: int, batch_size: int, floor: int) -> int:
@@ -31,10 +33,20 @@ def retrain_cap(budget_b: float, num_samples: int, batch_size: int, floor: int) 
     return max(math.ceil(budget_b * num_samples / batch_size), int(floor))
 
 
-def min_iters(cap: int, floor: int = 0) -> int:
-    """The iteration before which early stopping may not end a from-scratch training capped at ``cap``: half
-    the cap, and at least ``floor`` (a Re-train's: Train-only's convergence point)."""
-    return max(cap // 2, int(floor))
+def min_iters(cap: int, warmup: int, floor: int = 0) -> int:
+    """The iteration before which early stopping may not end a from-scratch training capped at ``cap``: where
+    its cosine has annealed to ``ANNEALED`` of the base rate, and at least ``floor`` (a Re-train's: Train-only's
+    convergence point)."""
+    from server.training.trainer import annealed_at
+
+    return max(annealed_at(cap, warmup, ANNEALED), int(floor))
+
+
+def reusable(manifest: dict[str, Any], min_iters_now: int) -> bool:
+    """Whether a cached from-scratch model is the run today's rule would train: trained with today's floor, or
+    one that ran past it anyway (the floor only decides whether a stop before it is allowed; a run that went on
+    past it made every decision the new rule makes, with the same seed and data)."""
+    return manifest["train_conf"]["min_iters"] == min_iters_now or manifest["iterations_run"] >= min_iters_now
 
 
 def converged(manifest: dict[str, Any]) -> bool:

@@ -29,7 +29,9 @@ NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6°
 # bumped whenever what a stage may see changes, so no cache of an older protocol is reused
 # (2: the teacher's map holds no held-out frame; ConDo's S is Train-only's S, validation chunks excluded;
 #  3: N = revealed images, a fixed-size replay buffer, Re-train capped by the budget rule, new scenes;
-#  4: early stopping may end neither Train-only nor a Re-train before half its cap)
+#  4: early stopping may end neither Train-only nor a Re-train before half its cap; amended since: not before
+#     its learning rate has annealed to 20 %, and a cached model of the half-cap floor is reused only where
+#     it ran past the new floor, which makes it the same run: `Bench._from_scratch`)
 PROTOCOL = 4
 
 
@@ -130,20 +132,41 @@ class Bench:
         self.seconds[name] = round(self.seconds.get(name, 0.0) + time.time() - started, 1)
 
     def train_only(self) -> Path:
-        """The baseline, trained to convergence: early stopping may not end it before half its cap. The cosine
-        schedule has not annealed before that, and one noisy validation run once stopped office-loop posenet
-        at 2000 of 6000 iterations (best 1200, training-scan median 1.52 m; 0.56 m where it ran to 5200)."""
+        """The baseline, trained to convergence: early stopping may not end it before its learning rate has
+        annealed (`condo_compute.min_iters`). One noisy validation run once stopped office-loop posenet at 2000
+        of 6000 iterations (best 1200, training-scan median 1.52 m; 0.56 m where it ran to 5200)."""
         from server.training.train import train_model
 
         out = self.models / "train_only"
+        cap = self.train_conf["max_iters"]
+        conf = {"min_iters": compute.min_iters(cap, self._warmup()), **self.train_conf,
+                "scene": self.scenes()[0]}  # later scenes are new scenes
+
+        def train():
+            with progress_bar(f"Train-only {self.arch}", cap, not self.quiet) as update, self.timer("train_only"):
+                train_model(self.dataset, self.arch, out, conf, update)
+
+        return self._from_scratch(out, conf["min_iters"], train)
+
+    def _warmup(self) -> int:
+        from server.training.train import default_conf
+
+        return self.train_conf.get("warmup_iters", default_conf["warmup_iters"])
+
+    @staticmethod
+    def _from_scratch(out: Path, min_iters: int, train) -> Path:
+        """A from-scratch model's stage: ``train()`` unless ``out`` holds a model today's early-stopping floor
+        would train too (`condo_compute.reusable`); one trained under an older floor that stopped before
+        today's is kept beside it as ``NAME.floorN`` and trained again."""
+        from shared.checkpoint import read_manifest
+
         with built(out) as done:
+            if done and not compute.reusable(read_manifest(out), min_iters):
+                older = read_manifest(out)["train_conf"]["min_iters"]
+                out.rename(out.with_name(f"{out.name}.floor{older}"))
+                done = False
             if not done:
-                with progress_bar(f"Train-only {self.arch}", self.train_conf.get("max_iters"),
-                                  not self.quiet) as update:
-                    conf = {"min_iters": compute.min_iters(self.train_conf["max_iters"]), **self.train_conf,
-                            "scene": self.scenes()[0]}  # later scenes are new scenes
-                    with self.timer("train_only"):
-                        train_model(self.dataset, self.arch, out, conf, update)
+                train()
         return out
 
     def teacher_labels(self, teacher: str) -> dict[str, list]:
@@ -296,25 +319,25 @@ class Bench:
     def retrain(self, tag: str, samples: list, conf: dict) -> Path:
         """From scratch on S ∪ Δ, capped by the budget rule unless ``conf`` sets ``max_iters``.
 
-        Early stopping may not end it before the iteration at which Train-only converged, nor before half its
-        cap (the care Train-only gets): more data should not need fewer iterations; a noisy validation dip once
-        stopped a posetransformer Re-train at 3000 where its Train-only had needed 5200, and an office-loop
-        posenet Re-train at 4600 of 12 267 with training scans worse than Train-only's (docs/results.md)."""
+        Early stopping may not end it before the iteration at which Train-only converged, nor before its
+        learning rate has annealed (the care Train-only gets): more data should not need fewer iterations; a
+        noisy validation dip once stopped a posetransformer Re-train at 3000 where its Train-only had needed
+        5200, and the half-cap floor let office-loop posenet Re-trains stop at 6800 of 13 334 at half the base
+        rate, with training scans worse than Train-only's (docs/results.md)."""
         from server.training.train import train_samples
         from shared.checkpoint import read_manifest
 
         out = self.models / tag
         floor = read_manifest(self.train_only())["iterations"]  # Train-only first: never under this stage's lock
-        with built(out) as done:
-            if not done:
-                cap = conf["max_iters"] if "max_iters" in conf else self.retrain_cap(samples)
-                conf = {"min_iters": compute.min_iters(cap, floor), **conf, "max_iters": cap}
-                train_set, validation = self.retrain_sets(samples)
-                with progress_bar(f"Re-train {tag}", conf.get("max_iters"), not self.quiet) as update:
-                    with self.timer(tag):
-                        train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch},
-                                      update)
-        return out
+        cap = conf["max_iters"] if "max_iters" in conf else self.retrain_cap(samples)
+        conf = {"min_iters": compute.min_iters(cap, self._warmup(), floor), **conf, "max_iters": cap}
+
+        def train():
+            train_set, validation = self.retrain_sets(samples)
+            with progress_bar(f"Re-train {tag}", cap, not self.quiet) as update, self.timer(tag):
+                train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch}, update)
+
+        return self._from_scratch(out, conf["min_iters"], train)
 
     def ground_truth_pool(self) -> list:
         """Δ with ground truth: every revealed frame of every inference scan."""

@@ -211,3 +211,9 @@ def lr_at(iteration: int, total: int, base_lr: float, warmup: int) -> float:
         return base_lr * (iteration + 1) / warmup
     progress = min(1.0, (iteration - warmup) / max(1, total - warmup))
     return base_lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def annealed_at(total: int, warmup: int, fraction: float) -> int:
+    """The first iteration at which `lr_at` has decayed to ``fraction`` of the base rate (0.05 <= fraction < 1)."""
+    progress = math.acos(2 * (fraction - 0.05) / 0.95 - 1) / math.pi
+    return warmup + math.ceil(progress * max(1, total - warmup))

@@ -115,14 +115,49 @@ def test_the_map_teachers_features_name_their_caches_apart_and_sift_keeps_the_ol
         key("hloc", "surf")
 
 
-def test_early_stopping_never_ends_train_only_before_half_its_cap(smoke_dataset, tmp_path):
+def test_early_stopping_never_ends_train_only_before_its_learning_rate_has_annealed(smoke_dataset, tmp_path):
     from bench.condo import Bench
+    from server.training.trainer import lr_at
 
     # validating every iteration with patience 1, early stopping alone would end it at the first dip
     bench = Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": 60, "backbone": "small", "batch_size": BATCH,
-                                                          "eval_every": 1, "patience": 1}, quiet=True)
+                                                          "eval_every": 1, "patience": 1, "warmup_iters": 5},
+                  quiet=True)
     manifest = read_manifest(bench.train_only())
-    assert manifest["train_conf"]["min_iters"] == 30 and manifest["iterations_run"] >= 30
+    floor = manifest["train_conf"]["min_iters"]
+    assert lr_at(floor, 60, 1.0, 5) <= 0.2 < lr_at(floor - 1, 60, 1.0, 5)  # the first annealed iteration
+    assert manifest["iterations_run"] >= floor > 30
+
+
+@pytest.mark.parametrize("total, warmup, fraction", [(6000, 50, 0.2), (13334, 50, 0.2), (60, 5, 0.5), (100, 0, 0.05)])
+def test_annealed_at_is_the_first_iteration_at_or_below_the_fraction(total, warmup, fraction):
+    from server.training.trainer import annealed_at, lr_at
+
+    k = annealed_at(total, warmup, fraction)
+    assert lr_at(k, total, 1.0, warmup) <= fraction + 1e-12 < lr_at(k - 1, total, 1.0, warmup)
+
+
+def test_a_model_cached_under_an_older_floor_is_reused_only_where_it_ran_past_todays(smoke_dataset, tmp_path):
+    from bench.condo import Bench
+    from server.training.train import train_model
+
+    conf = {"max_iters": 60, "backbone": "small", "batch_size": BATCH, "eval_every": 1, "warmup_iters": 5}
+    bench = Bench(smoke_dataset, tmp_path, "posenet", 0, {**conf, "patience": 1}, quiet=True)
+    out = bench.models / "train_only"
+    # under an older floor of 0, patience 1 stops it at its first validation dip, before today's floor
+    train_model(bench.dataset, "posenet", out, {**bench.train_conf, "min_iters": 0, "scene": bench.scenes()[0]})
+    older = read_manifest(out)
+    assert older["iterations_run"] < 40  # what makes it a different run from today's rule
+    manifest = read_manifest(bench.train_only())
+    assert manifest["train_conf"]["min_iters"] > older["iterations_run"] and manifest["iterations_run"] >= 40
+    assert read_manifest(out.with_name("train_only.floor0")) == older  # kept for the record, not reused
+
+    # the same older floor with a patience that never stops it: it ran past today's floor, so it is reused
+    bench = Bench(smoke_dataset, tmp_path / "b", "posenet", 0, {**conf, "patience": 1000}, quiet=True)
+    out = bench.models / "train_only"
+    train_model(bench.dataset, "posenet", out, {**bench.train_conf, "min_iters": 0, "scene": bench.scenes()[0]})
+    older = read_manifest(out)
+    assert read_manifest(bench.train_only()) == older and not out.with_name("train_only.floor0").exists()
 
 
 def test_early_stopping_ends_a_retrain_neither_before_train_only_converged_nor_before_half_its_cap(
@@ -135,7 +170,8 @@ def test_early_stopping_ends_a_retrain_neither_before_train_only_converged_nor_b
     floor = read_manifest(bench.train_only())["iterations"]
     # validating every iteration with patience 1, early stopping alone would end it at the first dip
     run = bench.retrain("retrain-floor", bench.labelled(), {"max_iters": 60, "eval_every": 1, "patience": 1})
-    assert read_manifest(run)["iterations_run"] >= max(floor, 30) and floor > 1  # and not before half its cap
+    # and not before its learning rate has annealed (warm-up 50 of a 60 cap: 58)
+    assert read_manifest(run)["iterations_run"] >= max(floor, 58) and floor > 1
 
 
 def test_every_round_reports_the_pooled_errors_after_it(bench_run, smoke_dataset):
