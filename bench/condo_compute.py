@@ -45,8 +45,11 @@ def min_iters(cap: int, warmup: int, floor: int = 0) -> int:
 def reusable(manifest: dict[str, Any], min_iters_now: int) -> bool:
     """Whether a cached from-scratch model is the run today's rule would train: trained with today's floor, or
     one that ran past it anyway (the floor only decides whether a stop before it is allowed; a run that went on
-    past it made every decision the new rule makes, with the same seed and data)."""
-    return manifest["train_conf"]["min_iters"] == min_iters_now or manifest["iterations_run"] >= min_iters_now
+    past it made every decision the new rule makes, with the same seed and data; one without early stopping
+    ran its cap whatever the floor)."""
+    conf = manifest["train_conf"]
+    return (conf["min_iters"] == min_iters_now or manifest["iterations_run"] >= min_iters_now
+            or not conf.get("early_stop", True))
 
 
 def converged(manifest: dict[str, Any]) -> bool:

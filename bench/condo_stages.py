@@ -41,13 +41,13 @@ def setting_dir(work: Path, data_name: str, seed: int) -> Path:
 
 
 @contextmanager
-def built(path: Path) -> Iterator[bool]:
-    """Whether the stage cached at ``path`` (a stage's directory, whose ``manifest.json`` marks it finished, or
-    a cache file) is already there, asked and answered under an exclusive lock on ``PATH.lock``: the caller
-    builds it inside the ``with`` when it is not. The lock is released when the process ends, so a stage torn
-    by a killed command is built again by the next one (the marker is written last)."""
+def built(path: Path, marker: Path | None = None) -> Iterator[bool]:
+    """Whether the stage cached at ``path`` is already there (``marker`` exists: by default ``path`` itself, a
+    cache file; a model's directory passes its ``manifest.json``), asked and answered under an exclusive lock
+    on ``PATH.lock``: the caller builds it inside the ``with`` when it is not. The lock is released when the
+    process ends, so a stage torn by a killed command is built again by the next one (the marker comes last)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    marker = path / "manifest.json" if path.suffix == "" else path
+    marker = marker or path
     with open(path.with_name(path.name + ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         yield marker.is_file()
@@ -160,7 +160,7 @@ class Bench:
         today's is kept beside it as ``NAME.floorN`` and trained again."""
         from shared.checkpoint import read_manifest
 
-        with built(out) as done:
+        with built(out, out / "manifest.json") as done:
             if done and not compute.reusable(read_manifest(out), min_iters):
                 older = read_manifest(out)["train_conf"]["min_iters"]
                 out.rename(out.with_name(f"{out.name}.floor{older}"))
@@ -282,7 +282,7 @@ class Bench:
             else:
                 pool = pool + new
                 data, extra = labelled, pool
-            with built(out) as done:
+            with built(out, out / "manifest.json") as done:
                 if not done:
                     with progress_bar(f"ConDo {tag} round {k} ({name})", None, not self.quiet) as update:
                         conf = {"budget_multiplier": multiplier, "seed": self.seed + k,

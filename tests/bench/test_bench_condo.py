@@ -137,6 +137,18 @@ def test_annealed_at_is_the_first_iteration_at_or_below_the_fraction(total, warm
     assert lr_at(k, total, 1.0, warmup) <= fraction + 1e-12 < lr_at(k - 1, total, 1.0, warmup)
 
 
+@pytest.mark.parametrize("min_iters, run, early_stop, floor_now, reused", [
+    (4450, 5400, True, 4450, True),    # trained under today's floor
+    (3000, 5400, True, 4450, True),    # an older floor, but it ran past today's: the same run
+    (6133, 7400, True, 9078, False),   # stopped before today's floor: another run
+    (6133, 569, False, 9078, True)])   # no early stopping (the budget sweep's equal-iteration Re-train): its cap
+def test_which_cached_from_scratch_models_today_s_floor_reuses(min_iters, run, early_stop, floor_now, reused):
+    from bench.condo_compute import reusable
+
+    manifest = {"iterations_run": run, "train_conf": {"min_iters": min_iters, "early_stop": early_stop}}
+    assert reusable(manifest, floor_now) is reused
+
+
 def test_a_model_cached_under_an_older_floor_is_reused_only_where_it_ran_past_todays(smoke_dataset, tmp_path):
     from bench.condo import Bench
     from server.training.train import train_model
