@@ -21,7 +21,7 @@ import numpy as np
 from server.teacher import label_quality
 from server.teacher.label_quality import Evidence, Sample
 
-CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 1}
+CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 2}  # 2: rows carry refine_position_std_m
 # Wide open, but with the candidate-spread check on (never failing) so that the spread is computed.
 RECORD_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
                "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_candidate_spread_m": 1e9,
@@ -34,6 +34,7 @@ SCORES = {
     "-reprojection_px": lambda e: None if e.reprojection_px is None else -e.reprojection_px,
     "-candidate_spread_m": lambda e: None if e.candidate_spread_m is None else -e.candidate_spread_m,
     "-refine_shift_m": lambda e: None if e.refine_shift_m is None else -e.refine_shift_m,
+    "-refine_position_std_m": lambda e: None if e.refine_position_std_m is None else -e.refine_position_std_m,
 }
 EVIDENCE_KEYS = tuple(Evidence.__dataclass_fields__)
 
@@ -215,7 +216,8 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
 
 
 SHORT = {"min_inliers": "inliers>=", "min_inlier_ratio": "ratio>=", "max_position_std_m": "std<=",
-         "max_reprojection_px": "reproj<=", "max_candidate_spread_m": "spread<=", "max_refine_shift_m": "shift<="}
+         "max_reprojection_px": "reproj<=", "max_candidate_spread_m": "spread<=", "max_refine_shift_m": "shift<=",
+         "max_refine_position_std_m": "refined std<="}
 
 
 def short(conf: dict) -> str:

@@ -141,7 +141,8 @@ def _fill(evidence: label_quality.Evidence, result: dict, keypoints: np.ndarray,
 def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_world, covariance, camera,
             intrinsics: Intrinsics, px: float, conf: dict, evidence: label_quality.Evidence):
     """Passes of guided matching against ``scene_map.refine``, each from the pose so far; a pass with fewer than
-    ``min_inliers`` distinct inliers leaves the pose as it was. Sets ``refine_inliers`` and ``refine_shift_m``."""
+    ``min_inliers`` distinct inliers leaves the pose as it was. Sets ``refine_inliers``, ``refine_shift_m`` and
+    ``refine_position_std_m``."""
     rconf, second = conf["refine"], scene_map.refine
     query = refine.query_features(second, image, rconf)
     names = [scene_map.names[i] for i in ranked]
@@ -160,6 +161,7 @@ def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_
         cam_from_world = result["cam_from_world"]
         covariance = np.asarray(result["covariance"]) if result.get("covariance") is not None else None
         evidence.refine_shift_m = float(np.linalg.norm(Pose.from_colmap(cam_from_world).t - start))
+        evidence.refine_position_std_m = label_quality.position_std(covariance, cam_from_world.rotation.matrix())
     return cam_from_world, covariance
 
 

@@ -23,6 +23,8 @@ default_conf = {
     "max_candidate_spread_m": None,  # disagreement of the per-candidate PnP poses ("candidates_disagree")
     "refine_required": True,      # a map with a second map: its refinement must succeed ("refinement_failed")
     "max_refine_shift_m": None,   # the refinement moved the pose farther ("refinement_disagrees")
+    "max_refine_position_std_m": None,  # the refined pose's own PnP covariance, as max_position_std_m for the
+                                  # first pass; None: not checked ("uncertain_refined_pose")
 }
 
 @dataclass
@@ -42,6 +44,7 @@ class Evidence:
                                              # refinement's min_inliers (0: none did; None: no second map)
     refine_shift_m: float | None = None      # distance between the first-pass and the refined pose (None: no
                                              # pass reached the refinement's min_inliers)
+    refine_position_std_m: float | None = None  # `position_std` of the refined pose (None: not refined)
 
 
 def position_std(covariance: np.ndarray | None, cam_from_world_rotation: np.ndarray) -> float | None:
@@ -97,6 +100,9 @@ def judge(evidence: Evidence, conf: dict | None = None) -> str | None:
     limit = conf["max_refine_shift_m"]
     if limit is not None and evidence.refine_shift_m is not None and evidence.refine_shift_m > limit:
         return "refinement_disagrees"
+    limit = conf["max_refine_position_std_m"]
+    if limit is not None and evidence.refine_position_std_m is not None and evidence.refine_position_std_m > limit:
+        return "uncertain_refined_pose"
     return None
 
 
@@ -109,7 +115,8 @@ default_grid = {
     "max_reprojection_px": (None, 3.0, 2.5, 2.0, 1.5, 1.0),
     "max_candidate_spread_m": (None, 2.0, 1.0, 0.5, 0.3, 0.2, 0.1),
     "max_refine_shift_m": (None, 0.5, 0.3, 0.2, 0.1, 0.05),  # fitted only where samples were refined
-}
+}  # max_refine_position_std_m is not fitted (each threshold multiplies the exhaustive grid): a PR score and a
+   # `--gate` candidate of `condo bench teacher --calibrate`
 OPEN = {"min_inliers": 0, "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_reprojection_px": None,
         "max_candidate_spread_m": None, "max_refine_shift_m": None}
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from test_hloc import read
 
-from server.teacher import load_teacher, refine
+from server.teacher import hloc, load_teacher, refine
 from server.teacher.label_quality import Evidence, judge
 from server.teacher.scenemap import load_map, save_map
 from shared.geometry import position_error, rotation_error_deg
@@ -78,6 +78,8 @@ def test_a_night_frame_is_labelled_right_and_rejected_by_no_check(combined_map, 
     frame = night[2]
     result = teacher.label(read(frame), smoke.intrinsics, frame)
     assert result.accepted and result.reason is None and result.covariance is not None
+    evidence = hloc.query(load_map(combined_map), read(frame), smoke.intrinsics).evidence
+    assert 0 < evidence.refine_position_std_m < 0.005 * smoke.scene_extent_m[frame.scene]  # the refined pose's own
     assert position_error(result.pose, frame.pose) < 0.005 * smoke.scene_extent_m[frame.scene]
     assert rotation_error_deg(result.pose, frame.pose) < 2.0
 
@@ -93,3 +95,15 @@ def test_a_failed_refinement_is_rejected_and_the_first_pass_evidence_is_gated():
     # many guided "inliers" do not rescue a first pass that found too few
     assert judge(Evidence(**{**found, "num_inliers": 12}, refine_inliers=51, refine_shift_m=0.02)) \
         == "too_few_inliers"
+
+
+def test_a_refined_pose_whose_own_covariance_is_too_wide_is_rejected_when_the_gate_asks():
+    found = dict(num_keypoints=500, best_retrieval_matches=80, num_matches=150, pnp_success=True, num_inliers=60,
+                 inlier_ratio=0.5, refine_inliers=40, refine_shift_m=0.05)
+    assert judge(Evidence(**found, refine_position_std_m=0.2)) is None  # off by default
+    assert judge(Evidence(**found, refine_position_std_m=0.2), {"max_refine_position_std_m": 0.1}) \
+        == "uncertain_refined_pose"
+    assert judge(Evidence(**found, refine_position_std_m=0.05), {"max_refine_position_std_m": 0.1}) is None
+    # a map without a second map has no refined pose: the check does not apply
+    assert judge(Evidence(**{k: v for k, v in found.items() if not k.startswith("refine")}),
+                 {"max_refine_position_std_m": 0.1}) is None
