@@ -78,7 +78,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
     train_only = read_manifest(train_only_dir)
     labels = bench.teacher_labels(teacher)
     condo = bench.condo(teacher)
-    retrain_gt = bench.retrain("retrain_gt", bench.ground_truth_after(), {})
+    retrain_gt = bench.retrain_gt()
     scratch = {"train_only": train_only, "retrain_gt": read_manifest(retrain_gt)}
     result: dict[str, Any] = {
         "seed": bench.seed, "teacher": teacher, "teacher_features": bench.teacher_features,
@@ -94,8 +94,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
                    for r in condo["rounds"]],
     }
     if retrain_teacher:
-        pool = [x for scan_labels in labels.values() for x in scan_labels]
-        run = bench.retrain(f"retrain_teacher-{bench.teacher_key(teacher)}", bench.labelled() + pool, {})
+        run = bench.retrain_teacher(teacher)
         result["retrain_teacher"] = errors_of(bench.evaluate(run))
         scratch["retrain_teacher"] = read_manifest(run)
     # iterated re-training: a converged Re-train from scratch after every step, by the same rule
@@ -139,10 +138,9 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
     elif stage == "condo":
         path = bench.condo(teacher)["final"]
     elif stage == "retrain_gt":
-        path = bench.retrain("retrain_gt", bench.ground_truth_after(), {})
+        path = bench.retrain_gt()
     else:
-        pool = [x for scan_labels in bench.teacher_labels(teacher).values() for x in scan_labels]
-        path = bench.retrain(f"retrain_teacher-{bench.teacher_key(teacher)}", bench.labelled() + pool, {})
+        path = bench.retrain_teacher(teacher)
     manifest = read_manifest(path)
     return out | {"checkpoint": str(path), "iterations": manifest["iterations"],
                   "iterations_run": manifest.get("iterations_run", manifest["iterations"])}

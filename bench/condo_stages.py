@@ -4,17 +4,15 @@ ConDo's rounds over the reveal schedule and the from-scratch Re-trains (`Bench`)
 A rerun with the same settings only redoes what is missing, so a sweep reuses the Train-only model, the map
 and the labels. The cache is keyed by names (arch, backbone, cap, teacher, budget, fraction) and by
 `PROTOCOL`, not by the full training conf. Each stage checks and fills its cache under an exclusive lock
-(`built`), so two commands on one ``--work`` (``--stage``, one per core) never train the same stage twice:
-the second waits for the first and reads its result.
+(`shared.durable.built`), so two commands on one ``--work`` (``--stage``, one per core) never train the same
+stage twice: the second waits for the first and reads its result.
 """
 
 from __future__ import annotations
 
-import fcntl
 import functools
 import json
 import time
-from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -22,6 +20,7 @@ from typing import Any
 from bench import condo_compute as compute
 from bench import condo_scenes as scenes_
 from condo.progress import progress_bar
+from shared.durable import built
 
 NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6° off, many times hloc's error
 
@@ -38,19 +37,6 @@ PROTOCOL = 4
 def setting_dir(work: Path, data_name: str, seed: int) -> Path:
     """The cache of one dataset and seed: its map and labels, and one folder per model setting."""
     return work / f"{data_name}-seed{seed}-p{PROTOCOL}"
-
-
-@contextmanager
-def built(path: Path, marker: Path | None = None) -> Iterator[bool]:
-    """Whether the stage cached at ``path`` is already there (``marker`` exists: by default ``path`` itself, a
-    cache file; a model's directory passes its ``manifest.json``), asked and answered under an exclusive lock
-    on ``PATH.lock``: the caller builds it inside the ``with`` when it is not. The lock is released when the
-    process ends, so a stage torn by a killed command is built again by the next one (the marker comes last)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    marker = marker or path
-    with open(path.with_name(path.name + ".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield marker.is_file()
 
 
 class Bench:
@@ -338,6 +324,15 @@ class Bench:
                 train_samples(train_set, validation, out, {**self.train_conf, **conf, "arch": self.arch}, update)
 
         return self._from_scratch(out, conf["min_iters"], train)
+
+    def retrain_gt(self) -> Path:
+        """Re-train with GT, the upper bound: from scratch on S ∪ Δ with ground truth for every revealed frame."""
+        return self.retrain("retrain_gt", self.ground_truth_after(), {})
+
+    def retrain_teacher(self, teacher: str) -> Path:
+        """From scratch on S ∪ Δ with the teacher's labels (``--retrain-teacher``)."""
+        pool = [x for scan_labels in self.teacher_labels(teacher).values() for x in scan_labels]
+        return self.retrain(f"retrain_teacher-{self.teacher_key(teacher)}", self.labelled() + pool, {})
 
     def ground_truth_pool(self) -> list:
         """Δ with ground truth: every revealed frame of every inference scan."""

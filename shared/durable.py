@@ -9,6 +9,8 @@ its bytes (and its name) survive a power cut:
 * `publish_dir`: the same for a directory whose files were already written and fsynced (checkpoints in
   the registry, verified downloads in the client cache).
 * `fsync_file`, `fsync_dir`: the two primitives.
+* `built`: whether something built once (a cache, a stage) is already there, asked under an exclusive
+  lock so that the process that finds it missing builds it while the others wait (POSIX `flock`).
 * `is_disk_full`: whether an OSError means no space (ENOSPC) or quota (EDQUOT) left. Such a failure
   inside `atomic_open` leaves nothing behind either (the temporary file is removed), so a caller can
   answer "storage full" and know nothing was half-written.
@@ -100,3 +102,17 @@ def copy_tree(src: Path, dest: Path) -> None:
 
 def mkdtemp(parent: Path) -> Path:
     return Path(tempfile.mkdtemp(dir=parent, prefix=TMP_PREFIX))
+
+
+@contextmanager
+def built(path: Path, marker: Path | None = None) -> Iterator[bool]:
+    """Whether ``path`` is already built (``marker`` exists: by default ``path`` itself, a file; a directory
+    passes the file its builder writes last), asked and answered under an exclusive lock on ``PATH.lock``:
+    the caller builds it inside the ``with`` when it is not, while other processes asking wait. The lock is
+    released when the process ends, so what a killed builder left half-done is built again by the next one."""
+    import fcntl  # POSIX only; the rest of this module also serves the client on Windows
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield (marker or path).exists()

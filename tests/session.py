@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 from pathlib import Path
 
+from shared.durable import built
+
 
 def built_once(path: Path, build) -> Path:
-    """``path`` as ``build(path)`` fills it, built by whichever process takes ``PATH.lock`` first; the others
-    wait on the lock, then read the finished directory. ``PATH.done`` marks it finished, so a build torn by a
+    """``path`` as ``build(path)`` fills it, built by whichever process takes its lock first (`built`); the
+    others wait, then read the finished directory. ``PATH.done`` marks it finished, so a build torn by a
     dying worker (its lock is released when the process ends) is built again by the next one."""
     done = path.with_name(path.name + ".done")
-    with open(path.with_name(path.name + ".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not done.is_file():
+    with built(path, done) as finished:
+        if not finished:
             shutil.rmtree(path, ignore_errors=True)
             path.mkdir(parents=True)
             build(path)
