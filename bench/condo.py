@@ -125,8 +125,8 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
 
 
 def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
-    """Build one stage of the main table (`STAGES`), with what it needs, from the cache where it can; what it
-    made (``seconds``: only what this command trained or labelled)."""
+    """Build one stage of the main table (`STAGES`), with what it needs, from the cache where it can; the
+    stage's checkpoint and iterations (the labels' quality for ``labels``)."""
     from shared.checkpoint import read_manifest
 
     out: dict[str, Any] = {"seed": bench.seed, "stage": stage}
@@ -235,7 +235,8 @@ def command(
     if stage is not None:
         if as_json:
             typer.echo(json.dumps(results[0] if len(results) == 1 else results, indent=2))
-        for done in [] if as_json else results:
+            return
+        for done in results:
             typer.echo(f"seed {done['seed']}: stage {stage} built" + (
                 f": {done['checkpoint']} (best of {done['iterations_run']} iterations: {done['iterations']})"
                 if "checkpoint" in done else ""))

@@ -43,13 +43,13 @@ def min_iters(cap: int, warmup: int, floor: int = 0) -> int:
 
 
 def reusable(manifest: dict[str, Any], min_iters_now: int) -> bool:
-    """Whether a cached from-scratch model is the run today's rule would train: trained with today's floor, or
-    one that ran past it anyway (the floor only decides whether a stop before it is allowed; a run that went on
-    past it made every decision the new rule makes, with the same seed and data; one without early stopping
-    ran its cap whatever the floor)."""
+    """Whether a cached from-scratch model is the run today's rule would train: trained with today's floor; or
+    under a lower one and it ran past today's anyway (the floor only decides whether a stop before it is
+    allowed, so such a run made every decision today's rule makes, with the same seed and data; under a
+    higher floor, today's rule might have stopped it sooner); or without early stopping (it ran its cap)."""
     conf = manifest["train_conf"]
-    return (conf["min_iters"] == min_iters_now or manifest["iterations_run"] >= min_iters_now
-            or not conf.get("early_stop", True))
+    return (conf["min_iters"] == min_iters_now or not conf.get("early_stop", True)
+            or conf["min_iters"] < min_iters_now <= manifest["iterations_run"])
 
 
 def converged(manifest: dict[str, Any]) -> bool:

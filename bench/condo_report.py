@@ -59,8 +59,8 @@ def _iterations(result: dict, name: str) -> str:
     if name not in it.get("best", {}):
         return str(it.get(name, 0))
     flag = "" if result["converged"][name] else ", NOT CONVERGED (best within 10 % of cap)"
-    lr = f", lr there {result['lr_at_best'][name]:g}x" if name in result.get("lr_at_best", {}) else ""
-    return f"{it[name]} run, best {it['best'][name]}{lr}, cap {it['cap'][name]}{flag}"
+    lr = result["lr_at_best"][name]
+    return f"{it[name]} run, best {it['best'][name]}, lr there {lr:g}x, cap {it['cap'][name]}{flag}"
 
 
 def over_seeds(results: list[dict]) -> dict[str, Any]:

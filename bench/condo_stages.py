@@ -147,11 +147,11 @@ class Bench:
         from shared.checkpoint import read_manifest
 
         with built(out, out / "manifest.json") as done:
-            if done and not compute.reusable(read_manifest(out), min_iters):
-                older = read_manifest(out)["train_conf"]["min_iters"]
-                out.rename(out.with_name(f"{out.name}.floor{older}"))
-                done = False
-            if not done:
+            cached = read_manifest(out) if done else None
+            if cached is not None and not compute.reusable(cached, min_iters):
+                out.rename(out.with_name(f"{out.name}.floor{cached['train_conf']['min_iters']}"))
+                cached = None
+            if cached is None:
                 train()
         return out
 

@@ -207,6 +207,9 @@ def calibrate(by_condition_rows: dict[str, list[dict]], negative_rows: list[dict
                           "outcome": {c: outcome(g, fitted_all) for c, g in by_condition.items()}
                           | {"negatives": outcome(negatives, fitted_all)}},
         "pr": curves,
+        # median CPU per query of the recorded rows (one localization each, the gate open)
+        "cpu_ms_per_query": {c: float(np.median([r["cpu_ms"] for r in rows])) for c, rows in by_condition_rows.items()
+                             if rows},
     }
     if candidate:
         gate = {**label_quality.default_conf, **candidate}

@@ -141,6 +141,7 @@ def test_annealed_at_is_the_first_iteration_at_or_below_the_fraction(total, warm
     (4450, 5400, True, 4450, True),    # trained under today's floor
     (3000, 5400, True, 4450, True),    # an older floor, but it ran past today's: the same run
     (6133, 7400, True, 9078, False),   # stopped before today's floor: another run
+    (9078, 9800, True, 4450, False),   # a higher older floor: today's rule might have stopped it sooner
     (6133, 569, False, 9078, True)])   # no early stopping (the budget sweep's equal-iteration Re-train): its cap
 def test_which_cached_from_scratch_models_today_s_floor_reuses(min_iters, run, early_stop, floor_now, reused):
     from bench.condo_compute import reusable
@@ -221,6 +222,9 @@ def test_every_from_scratch_model_reports_the_learning_rate_at_its_best_checkpoi
         conf = manifest["train_conf"]
         expected = lr_at(manifest["iterations"], conf["max_iters"], conf["lr"], conf["warmup_iters"]) / conf["lr"]
         assert result["lr_at_best"][name] == pytest.approx(expected, abs=1e-3) and 0.05 <= expected <= 1
+    # independently of the schedule's code: Train-only's 20 iterations end inside the 50-iteration linear warm-up
+    best = result["iterations"]["best"]["train_only"]
+    assert result["lr_at_best"]["train_only"] == pytest.approx((best + 1) / 50, abs=1e-3)
 
 
 def test_retrain_with_gt_is_capped_by_the_budget_rule_on_s_and_delta(bench_run, smoke_dataset):

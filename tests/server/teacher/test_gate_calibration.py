@@ -5,7 +5,9 @@ a night frame of smoke is labelled by the default SIFT teacher, right, and rejec
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
 from test_hloc import read
 from typer.testing import CliRunner
@@ -59,9 +61,17 @@ def test_pr_curves_are_well_formed_per_condition_and_score(report):
                 assert curve["recall"][-1] == 1.0 and 0.0 < curve["average_precision"] <= 1.0
 
 
+def test_the_report_states_the_median_cpu_per_query_of_the_frames_it_recorded(report):
+    files = [json.loads(p.read_text()) for p in Path(report["cache"]).glob("seq-*.json")]
+    cached = {f["header"]["scan"]: f["rows"] for f in files}
+    assert len(report["cpu_ms_per_query"]) == len(cached) > 0
+    for condition, ms in report["cpu_ms_per_query"].items():
+        rows = cached[condition.split(":")[0]]
+        assert ms == pytest.approx(float(np.median([r["cpu_ms"] for r in rows]))) and ms > 0
+
+
 def test_the_figure_is_written_and_the_evidence_cached_per_condition(report, smoke):
     cache = report["cache"]
-    from pathlib import Path
 
     names = sorted(p.name for p in Path(cache).glob("*.json"))
     assert names == sorted([f"{s.name}.json" for s in smoke.by_role("inference")] + ["negatives-1.json"])
@@ -69,8 +79,6 @@ def test_the_figure_is_written_and_the_evidence_cached_per_condition(report, smo
 
 
 def test_a_second_run_reads_the_cache_and_a_refresh_repeats_the_evidence(report, smoke_dir, smoke_map):
-    from pathlib import Path
-
     cache = Path(report["cache"])
     before = {p.name: (p.stat().st_mtime_ns, json.loads(p.read_text())) for p in cache.glob("*.json")}
     again = calibrate(smoke_dir, smoke_map, cache)
@@ -104,7 +112,9 @@ def test_a_night_frame_is_labelled_right_by_the_default_teacher_and_rejected_by_
 def test_a_candidate_gate_is_reported_per_condition_from_the_same_evidence(report, smoke_dir, smoke_map):
     candidate = {"min_inliers": 60, "max_refine_shift_m": 0.3}
     again = calibrate(smoke_dir, smoke_map, report["cache"], "--gate", json.dumps(candidate))
-    assert {k: v for k, v in again.items() if k != "candidate_gate"} == report  # the cached evidence, reused
+    # the cached evidence, reused (timings aside: a test above may have refreshed the cache)
+    assert {k: v for k, v in again.items() if k not in ("candidate_gate", "cpu_ms_per_query")} == \
+        {k: v for k, v in report.items() if k != "cpu_ms_per_query"}
     block = again["candidate_gate"]
     assert block["conf"] == candidate and set(block["outcome"]) == {*report["default_gate"]}
     for condition, default in report["default_gate"].items():
