@@ -41,11 +41,14 @@ def train(
     data_dir: Path = typer.Argument(..., help="dataset (7-Scenes layout, with or without condo.json)"),
     arch: str = typer.Option("posenet", help="posenet | posetransformer"),
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
-    backbone: str = typer.Option("small", help="small (from scratch) | lite0 (ImageNet) | auto"),
+    backbone: str = typer.Option("small", help="small | resnet-tiny | resnet-tiny-se | resnet-lean (from scratch) | "
+                                 "lite0 (ImageNet) | auto"),
     scene: str = typer.Option(None, help="scene of a multi-scene dataset (default: the first)"),
     max_iters: int = typer.Option(MAX_ITERS, help="hard iteration cap; early stopping usually ends sooner"),
     batch_size: int = typer.Option(32),
     seed: int = typer.Option(0, help="seed of training and of the held-out split (recorded as split_seed)"),
+    no_early_stop: bool = typer.Option(False, "--no-early-stop",
+                                       help="run exactly --max-iters (accuracy at equal iterations)"),
     as_json: bool = typer.Option(False, "--json", help="print the manifest as JSON"),
 ) -> None:
     """Train a Train-only APR on the training scans until the validation error stops improving."""
@@ -58,7 +61,7 @@ def train(
     from server.training.train import train_model
 
     conf = {"max_iters": max_iters, "backbone": backbone, "scene": scene, "batch_size": batch_size, "seed": seed,
-            "split_seed": seed}
+            "split_seed": seed, "early_stop": not no_early_stop}
     with progress_bar(f"train {arch}", max_iters) as update:
         manifest = train_model(dataset, arch, out, conf, progress=update)
     if as_json:

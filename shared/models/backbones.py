@@ -208,8 +208,9 @@ class MobileNetSmall(nn.Module):
         return self.features(x)
 
 
-def _conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> list[nn.Module]:
-    return [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False), nn.BatchNorm2d(cout),
+def _conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1, padding: int | None = None) -> list[nn.Module]:
+    padding = kernel // 2 if padding is None else padding
+    return [nn.Conv2d(cin, cout, kernel, stride, padding, bias=False), nn.BatchNorm2d(cout),
             nn.ReLU(inplace=True)]
 
 
@@ -242,6 +243,8 @@ class ResNetTiny(nn.Module):
         "widths": (16, 32, 64, 96, 192),  # output channels of the five stride-2 3x3 conv + BN + ReLU stages
         "blocks": (0, 0, 0, 1, 1),        # basic residual blocks after each stage's downsampling conv
         "se": (0, 0, 0, 0, 0),            # 1: squeeze-excitation (channel gating) in that stage's blocks
+        "stem": "conv3x3",                # first stage: "conv3x3" (stride 2, like the others) | "patch4" (a
+                                          # 4x4 stride-4 conv: one stage fewer, no 80x60 map to train through)
         "out_channels": 384,              # the final 1x1 conv + BN + ReLU (what heads see)
         "normalize_input": False,         # per-image, per-channel mean/std normalisation of the input first
                                           # (instance norm without weights): invariant to global gain/offset
@@ -253,10 +256,15 @@ class ResNetTiny(nn.Module):
         if not len(conf["widths"]) == len(conf["blocks"]) == len(conf["se"]):
             raise ValueError(f"widths {conf['widths']}, blocks {conf['blocks']} and se {conf['se']} need one "
                              "entry per stage")
+        if conf["stem"] not in ("conv3x3", "patch4"):
+            raise ValueError(f"unknown stem {conf['stem']!r}; choose conv3x3 or patch4")
+        patch = conf["stem"] == "patch4"
+        if len(conf["widths"]) + patch != 5:  # the heads and max_tokens assume stride 32
+            raise ValueError(f"{len(conf['widths'])} stages with stem {conf['stem']} is not stride 32")
         layers: list[nn.Module] = []
         cin = 3
-        for width, blocks, se in zip(conf["widths"], conf["blocks"], conf["se"], strict=True):
-            layers += _conv_bn_relu(cin, width, 3, 2)
+        for i, (width, blocks, se) in enumerate(zip(conf["widths"], conf["blocks"], conf["se"], strict=True)):
+            layers += _conv_bn_relu(cin, width, 4, 4, 0) if patch and i == 0 else _conv_bn_relu(cin, width, 3, 2)
             layers += [BasicBlock(width, bool(se)) for _ in range(blocks)]
             cin = width
         layers += _conv_bn_relu(cin, conf["out_channels"], 1)
@@ -284,8 +292,19 @@ class ResNetTinySE(ResNetTiny):
     default_conf = {**ResNetTiny.default_conf, "se": (0, 0, 0, 1, 1)}
 
 
+class ResNetLean(ResNetTiny):
+    """``resnet-tiny-se`` cut where an AVX2 CPU spends a training step (docs/training.md, "Step speed"): a
+    4x4 stride-4 patch stem instead of the two first 3x3 stages (the 80x60x16 map's batch norm and ReLU are
+    memory-bound and cost a quarter of the step), and the two residual stages at 80 and 160 channels instead
+    of 96 and 192 (their dense 3x3 convolutions are compute-bound, so FLOPs are time).
+    Shapes: [B, 3, 120, 160] -> 40x30x32 -> 20x15x64 -> 10x8x80 (+SE block) -> 5x4x160 (+SE block) -> [B, 384, 4, 5]."""
+
+    default_conf = {**ResNetTiny.default_conf, "stem": "patch4", "widths": (32, 64, 80, 160),
+                    "blocks": (0, 0, 1, 1), "se": (0, 0, 1, 1)}
+
+
 BACKBONES = {"lite0": EfficientNetLite0, "small": MobileNetSmall, "resnet-tiny": ResNetTiny,
-             "resnet-tiny-in": ResNetTinyNormalized, "resnet-tiny-se": ResNetTinySE}
+             "resnet-tiny-in": ResNetTinyNormalized, "resnet-tiny-se": ResNetTinySE, "resnet-lean": ResNetLean}
 
 
 def build_backbone(name: str, pretrained: bool) -> nn.Module:
