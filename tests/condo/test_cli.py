@@ -92,3 +92,19 @@ def test_scene_init_json_reports_its_stages_on_stderr(tmp_path, smoke_dataset):
     for stage in ("hloc teacher map, then Train-only posenet", "building the teacher map",
                   "training the Train-only posenet", "Train-only posenet: "):
         assert stage in result.stderr
+
+
+def test_train_no_early_stop_runs_exactly_max_iters_with_the_backbone_asked(tmp_path, smoke_dataset):
+    out = tmp_path / "ckpt"
+    result = run_condo("train", str(smoke_dataset), "--backbone", "resnet-lean", "--max-iters", "3",
+                       "--no-early-stop", "--out", str(out), "--json")
+    assert result.returncode == 0, result.stderr
+    manifest = json.loads(result.stdout)
+    assert manifest["train_conf"]["early_stop"] is False and manifest["iterations_run"] == 3
+    assert manifest["model"]["backbone"] == "resnet-lean"
+
+
+def test_train_refuses_an_unknown_backbone_before_any_work(tmp_path, smoke_dataset):
+    result = run_condo("train", str(smoke_dataset), "--backbone", "resnet-huge", "--out", str(tmp_path / "c"))
+    assert result.returncode == 2 and "unknown backbone 'resnet-huge'" in result.stderr
+    assert not (tmp_path / "c").exists()

@@ -12,7 +12,7 @@ from shared.models.backbones import BACKBONES, ResNetTiny, SqueezeExcite
 from shared.preprocess import default_conf as preprocess
 
 
-@pytest.mark.parametrize("name", ["small", "resnet-tiny", "resnet-tiny-in", "resnet-tiny-se"])
+@pytest.mark.parametrize("name", ["small", "resnet-tiny", "resnet-tiny-in", "resnet-tiny-se", "resnet-lean"])
 def test_a_backbone_maps_images_to_a_stride_32_map_of_out_channels(name):
     backbone = BACKBONES[name](pretrained=False).eval()
     with torch.no_grad():
@@ -27,6 +27,25 @@ def test_resnet_tiny_refuses_an_unknown_option_and_mismatched_stages():
         ResNetTiny(widths=(16, 32), blocks=(0,))
     with pytest.raises(ValueError, match="one entry per stage"):
         ResNetTiny(se=(0, 1))
+
+
+def test_the_patch_stem_replaces_the_first_two_stages_with_one_stride_4_conv():
+    lean = BACKBONES["resnet-lean"]()
+    stem = lean.features[0]
+    assert (stem.kernel_size, stem.stride, stem.padding, stem.out_channels) == ((4, 4), (4, 4), (0, 0), 32)
+    with torch.no_grad():
+        assert lean.features[:3](torch.randn(1, 3, 120, 160)).shape == (1, 32, 30, 40)  # no 80x60 map
+    gates = [m for m in lean.modules() if isinstance(m, SqueezeExcite)]
+    assert [g.expand.out_channels for g in gates] == [80, 160]
+
+
+def test_a_stem_or_stage_count_that_breaks_stride_32_is_refused():
+    with pytest.raises(ValueError, match="unknown stem"):
+        ResNetTiny(stem="patch8")
+    with pytest.raises(ValueError, match="not stride 32"):
+        ResNetTiny(stem="patch4")  # five 3x3 stages after a stride-4 stem: stride 64
+    with pytest.raises(ValueError, match="not stride 32"):
+        ResNetTiny(widths=(16, 32, 64, 96), blocks=(0, 0, 0, 0), se=(0, 0, 0, 0))
 
 
 def test_resnet_tiny_se_gates_the_channels_of_the_last_two_stages_blocks_only():
@@ -46,7 +65,8 @@ def test_resnet_tiny_in_is_blind_to_a_global_gain_and_offset_of_its_input():
 
 @pytest.mark.parametrize("arch, backbone", [("posenet", "resnet-tiny"), ("posetransformer", "resnet-tiny"),
                                             ("posenet", "resnet-tiny-in"), ("posenet", "resnet-tiny-se"),
-                                            ("posetransformer", "resnet-tiny-se")])
+                                            ("posetransformer", "resnet-tiny-se"), ("posenet", "resnet-lean"),
+                                            ("posetransformer", "resnet-lean")])
 def test_resnet_tiny_exports_an_onnx_graph_that_matches_torch(tmp_path, arch, backbone):
     torch.manual_seed(0)
     model = build_model(arch, backbone=backbone, scenes=["scene"], pretrained=False).eval()
@@ -60,7 +80,7 @@ def test_resnet_tiny_exports_an_onnx_graph_that_matches_torch(tmp_path, arch, ba
     np.testing.assert_allclose(np.abs(q_onnx), np.abs(torch.nn.functional.normalize(q, dim=-1).numpy()), atol=1e-4)
 
 
-@pytest.mark.parametrize("backbone", ["small", "resnet-tiny", "resnet-tiny-se"])
+@pytest.mark.parametrize("backbone", ["small", "resnet-tiny", "resnet-tiny-se", "resnet-lean"])
 def test_a_checkpoint_loads_with_the_backbone_its_manifest_names(tmp_path, backbone):
     torch.manual_seed(0)
     model = build_model("posenet", backbone=backbone, scenes=["scene"], pretrained=False).eval()
