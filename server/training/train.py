@@ -31,7 +31,8 @@ logger = logging.getLogger(__name__)
 default_conf: dict[str, Any] = {
     "arch": "posenet",
     "backbone": "small",      # from scratch: "small" | "resnet-tiny-se" (2x faster step, equal accuracy on posenet;
-                              # docs/models.md "Backbones") | "resnet-tiny"; "lite0" (ImageNet weights); "auto"
+                              # docs/models.md "Backbones") | "resnet-lean" (the same for AVX2-only CPUs) |
+                              # "resnet-tiny"; "lite0" (ImageNet weights); "auto"
     "pretrained": True,       # load ImageNet weights when the backbone has them
     "scene": None,            # one scene of the dataset; None: the first (posenet) or all (posetransformer)
     "batch_size": 32,

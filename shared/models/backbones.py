@@ -8,8 +8,10 @@
   about 2x cheaper per training iteration than ``small`` on a CPU and no slower on the client; failed the
   demo's night scan on both seeds tried, so not equal to ``small`` (docs/training.md "Step speed").
   ``resnet-tiny-in``: the same with each input image instance-normalised first (experimental).
-* ``resnet-tiny-se`` (the default): ``resnet-tiny`` with squeeze-excitation in the last two stages' blocks;
-  as fast, and equal to ``small`` in held-out accuracy at equal iterations as docs/training.md defines it.
+* ``resnet-tiny-se``: ``resnet-tiny`` with squeeze-excitation in the last two stages' blocks; as fast, and
+  equal to ``small`` in held-out accuracy at equal iterations as docs/training.md defines it.
+* ``resnet-lean``: ``resnet-tiny-se`` with a 4x4 stride-4 patch stem and 80/160-channel residual stages,
+  for CPUs without AVX-512 (docs/training.md, "`resnet-lean`").
 
 Every backbone maps images [B, 3, H, W] to a stride-32 feature map [B, out_channels, ceil(H/32), ceil(W/32)]
 (5x4 at 160x120), exposes ``out_channels``, and takes a conf merged over its commented ``default_conf``.
