@@ -55,20 +55,15 @@ def color_jitter_tensor(images: torch.Tensor, generator: torch.Generator, streng
     `normalize`, batched.
 
     Brightness b, contrast c and saturation s applied in turn are one affine map per image,
-    y = s c b x + (1 - s) c b gray(x) + (1 - c) b mean(x) (gray: the mean over channels), and the
-    normalisation (y - mean) / std is another, so both are folded into one map per image and channel; the clamp
-    to [0, 255] becomes a clamp to the normalised bounds. The batch is read in about five passes (gray from the
-    uint8 planes, where the sum over channels is contiguous); same draws, equal to the step-by-step form to
-    rounding."""
+    y = s c b x + (1 - s) c b gray(x) + (1 - c) b mean(x) (gray: the mean over channels), so the batch is
+    read in about five passes instead of a dozen; same draws, equal to the step-by-step form to rounding."""
     x = images.to(dtype=torch.float32, memory_format=torch.channels_last)
-    if strength <= 0:
-        return x.sub_(mean).div_(std)
-    b, c, s = torch.rand(3, len(x), 1, 1, 1, generator=generator) * (2 * strength) + (1 - strength)
-    gray = images.sum(dim=1, keepdim=True, dtype=torch.float32).div_(3)  # [B, 1, h, w]
-    offset = (1 - c) * b * gray.mean(dim=(2, 3), keepdim=True)
-    y = torch.addcmul((offset - mean) / std, x, s * c * b / std)
-    y.addcmul_(gray, (1 - s) * c * b / std)
-    return y.clamp_(-mean / std, (255 - mean) / std)
+    if strength > 0:
+        b, c, s = torch.rand(3, len(x), 1, 1, 1, generator=generator) * (2 * strength) + (1 - strength)
+        gray = x.mean(dim=1, keepdim=True)                   # [B, 1, h, w]
+        offset = (1 - c) * b * gray.mean(dim=(2, 3), keepdim=True)
+        x = torch.addcmul(offset, x, s * c * b).add_(gray.mul_((1 - s) * c * b)).clamp_(0, 255)
+    return x.sub_(mean).div_(std)
 
 
 # glibc mallopt parameters (malloc.h): allocations below the mmap threshold come from the heap, and the heap
