@@ -41,8 +41,8 @@ def train(
     data_dir: Path = typer.Argument(..., help="dataset (7-Scenes layout, with or without condo.json)"),
     arch: str = typer.Option("posenet", help="posenet | posetransformer"),
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
-    backbone: str = typer.Option("small", help="small | resnet-tiny | resnet-tiny-se | resnet-lean (from scratch) | "
-                                 "lite0 (ImageNet) | auto"),
+    backbone: str = typer.Option("small", help="a backbone of docs/models.md (small, the default, and resnet-* "
+                                 "from scratch; lite0 with ImageNet weights) or auto"),
     scene: str = typer.Option(None, help="scene of a multi-scene dataset (default: the first)"),
     max_iters: int = typer.Option(MAX_ITERS, help="hard iteration cap; early stopping usually ends sooner"),
     batch_size: int = typer.Option(32),

@@ -297,7 +297,7 @@ class ResNetTinySE(ResNetTiny):
 class ResNetLean(ResNetTiny):
     """``resnet-tiny-se`` cut where an AVX2 CPU spends a training step (docs/training.md, "Step speed"): a
     4x4 stride-4 patch stem instead of the two first 3x3 stages (the 80x60x16 map's batch norm and ReLU are
-    memory-bound and cost a quarter of the step), and the two residual stages at 80 and 160 channels instead
+    memory-bound), and the two residual stages at 80 and 160 channels instead
     of 96 and 192 (their dense 3x3 convolutions are compute-bound, so FLOPs are time).
     Shapes: [B, 3, 120, 160] -> 40x30x32 -> 20x15x64 -> 10x8x80 (+SE block) -> 5x4x160 (+SE block) -> [B, 384, 4, 5]."""
 

@@ -94,13 +94,14 @@ def test_scene_init_json_reports_its_stages_on_stderr(tmp_path, smoke_dataset):
         assert stage in result.stderr
 
 
-def test_train_no_early_stop_runs_exactly_max_iters_with_the_backbone_asked(tmp_path, smoke_dataset):
+def test_train_no_early_stop_trains_without_validating_for_exactly_max_iters(tmp_path, smoke_dataset):
     out = tmp_path / "ckpt"
     result = run_condo("train", str(smoke_dataset), "--backbone", "resnet-lean", "--max-iters", "3",
                        "--no-early-stop", "--out", str(out), "--json")
     assert result.returncode == 0, result.stderr
     manifest = json.loads(result.stdout)
     assert manifest["train_conf"]["early_stop"] is False and manifest["iterations_run"] == 3
+    assert manifest["history"] == []  # with early stopping on, the last iteration would be validated (one entry)
     assert manifest["model"]["backbone"] == "resnet-lean"
 
 
