@@ -146,6 +146,18 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
                   "iterations_run": manifest.get("iterations_run", manifest["iterations"])}
 
 
+def render(preset: str, data_dir: Path, seed: int) -> None:
+    """The preset's world and scans at ``data_dir``, rendered once: ``--stage`` runs started side by side (one
+    per core) wait for the first one's render instead of drawing into the same folder together."""
+    from server.data.synth import generate
+    from shared.durable import built
+
+    with built(data_dir, marker=data_dir / "condo.json") as done:
+        if not done:
+            with progress_bar(f"synth {preset} (seed {seed})", None) as update:
+                generate(preset, data_dir, seed=seed, progress=lambda d, t: update(d, t))
+
+
 def command(
     preset: str = typer.Option("office-loop", help="synthetic preset: " + " | ".join(PRESETS)),
     arch: str = typer.Option("posenet", help="posenet | posetransformer"),
@@ -179,8 +191,6 @@ def command(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train-only vs ConDo vs Re-train with GT on held-out frames (paper Tables 1-2), with plots."""
-    from server.data.synth import generate
-
     if arch not in ("posenet", "posetransformer"):
         fail(f"unknown arch {arch!r}")
     if teacher not in TEACHERS:
@@ -216,9 +226,7 @@ def command(
         data_dir, name = data, data.name if data is not None else preset
         if data is None:  # each seed renders its own world and trajectories
             data_dir = work / "data" / f"{preset}-seed{s}"
-            if not (data_dir / "condo.json").is_file():
-                with progress_bar(f"synth {preset} (seed {s})", None) as update:
-                    generate(preset, data_dir, seed=s, progress=lambda d, t: update(d, t))
+            render(preset, data_dir, s)
         bench = Bench(data_dir, setting_dir(work, name, s), arch, s,
                       {"max_iters": max_iters, "backbone": backbone, "threads": threads,
                        "batch_size": batch_size}, quiet=False, teacher_features=teacher_features)

@@ -290,9 +290,10 @@ def test_a_stage_alone_builds_what_it_needs_and_no_more(smoke_dataset, tmp_path)
     assert "condo-gt" in seconds and "retrain_gt" not in seconds and "train_only" not in seconds  # from the cache
 
 
-def test_two_commands_on_one_work_dir_build_a_stage_once(smoke_dataset, tmp_path):
-    # two real processes asking for the same missing stage at once: one trains it, the other waits for its lock
-    args = [sys.executable, "-m", "condo.cli", "bench", "condo", "--data", str(smoke_dataset), "--teacher", "gt",
+def test_two_commands_on_one_work_dir_render_the_preset_and_build_a_stage_once(tmp_path):
+    # two real processes asking for the same missing render and stage at once: one renders and trains, the
+    # other waits for its locks
+    args = [sys.executable, "-m", "condo.cli", "bench", "condo", "--preset", "smoke", "--teacher", "gt",
             "--max-iters", "60", "--batch-size", str(BATCH), "--work", str(tmp_path), "--stage", "train_only",
             "--json"]
     procs = [subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -302,6 +303,7 @@ def test_two_commands_on_one_work_dir_build_a_stage_once(smoke_dataset, tmp_path
     results = [json.loads(out) for out, _ in outs]
     assert results[0]["checkpoint"] == results[1]["checkpoint"]
     assert sum("train_only" in r["seconds"] for r in results) == 1  # trained by exactly one of them
+    assert sum("synth smoke" in err for _, err in outs) == 1  # rendered by exactly one of them
 
 
 @pytest.mark.parametrize("args, message", [(["--stage", "rounds"], "unknown stage"),
