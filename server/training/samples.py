@@ -38,7 +38,8 @@ class ImageCache:
     """Decoded images at the network's input size (uint8), read once: a round revisits each many times.
 
     ``batch`` gives HxWx3 BGR arrays (evaluation, the reference step); ``batch_tensor`` gives the same
-    pixels as a uint8 [B, 3, h, w] RGB tensor, each image converted once (the fast step augments on it)."""
+    pixels as a uint8 [B, 3, h, w] RGB tensor (channels-last), each image converted once (the fast step
+    augments on it)."""
 
     def __init__(self, preprocess_conf: dict):
         self.conf = preprocess_conf
@@ -56,12 +57,15 @@ class ImageCache:
         return np.stack([self.get(p) for p in paths])
 
     def batch_tensor(self, paths: list[Path]) -> torch.Tensor:
-        """uint8 [B, 3, h, w] RGB (channel order of the normalised input) of ``paths``."""
+        """uint8 [B, 3, h, w] RGB (channel order of the normalised input) of ``paths``, laid out channels-last
+        in memory (each image is kept as h x w x 3 RGB), the layout the fast step computes in: converting it
+        to float32 is then one straight pass, not a transposing copy (6.6 of a posetransformer step's ~155 ms
+        on the AVX2 VM)."""
         out = []
         for p in paths:
             x = self._tensors.get(p)
             if x is None:
-                x = torch.from_numpy(np.ascontiguousarray(self.get(p)[:, :, ::-1].transpose(2, 0, 1)))
+                x = torch.from_numpy(np.ascontiguousarray(self.get(p)[:, :, ::-1]))
                 self._tensors[p] = x
             out.append(x)
-        return torch.stack(out)
+        return torch.stack(out).permute(0, 3, 1, 2)

@@ -56,14 +56,26 @@ def color_jitter_tensor(images: torch.Tensor, generator: torch.Generator, streng
 
     Brightness b, contrast c and saturation s applied in turn are one affine map per image,
     y = s c b x + (1 - s) c b gray(x) + (1 - c) b mean(x) (gray: the mean over channels), so the batch is
-    read in about five passes instead of a dozen; same draws, equal to the step-by-step form to rounding."""
+    read in about five passes instead of a dozen; same draws, equal to the step-by-step form to rounding.
+
+    In channels-last memory the 3 channels are the innermost dimension, and an op that broadcasts over
+    them (a per-channel mean, a grey image added to every channel, a reduction over channels) runs
+    element by element: about 12 of the step's ~160 ms on the AVX2 VM. So each pass here is written
+    over contiguous rows instead (the channel sum by hand, the grey image expanded to three channels, the
+    per-channel constants tiled along a row): the same operations on the same values in the same order,
+    so the result is bit for bit what the broadcasting form gives (`tests/server/training/test_trainer.py`)."""
     x = images.to(dtype=torch.float32, memory_format=torch.channels_last)
+    batch, _, h, w = x.shape
     if strength > 0:
         b, c, s = torch.rand(3, len(x), 1, 1, 1, generator=generator) * (2 * strength) + (1 - strength)
-        gray = x.mean(dim=1, keepdim=True)                   # [B, 1, h, w]
+        hwc = x.permute(0, 2, 3, 1)                          # [B, h, w, 3], contiguous
+        gray = (hwc[..., 0] + hwc[..., 1] + hwc[..., 2]).div_(3).unsqueeze(1)  # [B, 1, h, w]: mean over channels
         offset = (1 - c) * b * gray.mean(dim=(2, 3), keepdim=True)
-        x = torch.addcmul(offset, x, s * c * b).add_(gray.mul_((1 - s) * c * b)).clamp_(0, 255)
-    return x.sub_(mean).div_(std)
+        gray = gray.mul_((1 - s) * c * b).expand(batch, 3, h, w).contiguous(memory_format=torch.channels_last)
+        x = torch.addcmul(offset, x, s * c * b).add_(gray).clamp_(0, 255)
+    rows = x.permute(0, 2, 3, 1).view(batch * h, w * 3)     # the same memory, one image row per row
+    rows.sub_(mean.reshape(3).repeat(w)).div_(std.reshape(3).repeat(w))
+    return x
 
 
 # glibc mallopt parameters (malloc.h): allocations below the mmap threshold come from the heap, and the heap

@@ -1,5 +1,6 @@
-"""The fast training step (``step="fast"``): its folded colour jitter is the step-by-step definition, and its
-optimizer stays multi-tensor (foreach) AdamW after loading a state saved by the other step."""
+"""The fast training step (``step="fast"``): its folded colour jitter is the step-by-step definition (and,
+written row-wise for the CPU, exactly the broadcasting form's floats), and its optimizer stays multi-tensor
+(foreach) AdamW after loading a state saved by the other step."""
 
 import cv2
 import numpy as np
@@ -26,6 +27,29 @@ def test_the_folded_jitter_equals_brightness_contrast_saturation_clamp_then_norm
     x = (gray + (x - gray) * s).clamp(0, 255)               # saturation about the gray image
     torch.testing.assert_close(out, (x - MEAN) / STD, atol=1e-5, rtol=1e-5)
     assert out.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_the_row_wise_jitter_is_bit_for_bit_the_broadcasting_form():
+    # the broadcasting form (per-channel constants, a grey image, a mean over channels broadcast in
+    # channels-last memory) is slow on the CPU; the shipped form must give exactly its floats
+    images = torch.from_numpy(np.random.default_rng(1).integers(0, 256, (8, 120, 160, 3), dtype=np.uint8))
+    images = images.permute(0, 3, 1, 2)  # channels-last memory, as `ImageCache.batch_tensor` gives
+    out = color_jitter_tensor(images, torch.Generator().manual_seed(7), 0.4, MEAN, STD)
+    b, c, s = torch.rand(3, 8, 1, 1, 1, generator=torch.Generator().manual_seed(7)) * 0.8 + 0.6
+    x = images.to(dtype=torch.float32, memory_format=torch.channels_last)
+    gray = x.mean(dim=1, keepdim=True)
+    offset = (1 - c) * b * gray.mean(dim=(2, 3), keepdim=True)
+    x = torch.addcmul(offset, x, s * c * b).add_(gray.mul_((1 - s) * c * b)).clamp_(0, 255)
+    assert torch.equal(out, x.sub_(MEAN).div_(STD))
+
+
+def test_the_image_cache_gives_the_fast_step_rgb_pixels_in_channels_last_memory(tmp_path):
+    trainer, samples = _trainer("fast", tmp_path)
+    paths = [s.image_path for s in samples]
+    images = trainer.cache.batch_tensor(paths)
+    assert images.shape == (4, 3, 120, 160) and images.dtype == torch.uint8
+    assert images.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(images, torch.from_numpy(trainer.cache.batch(paths)[..., ::-1].copy()).permute(0, 3, 1, 2))
 
 
 def _trainer(step: str, tmp_path) -> tuple[Trainer, list[Sample]]:
