@@ -6,8 +6,8 @@ threads. The two sides:
 
 * **reference**: what training was before issue #16, the ``small`` backbone (MobileNetV3-small-like) with
   the plain eager step (``step="reference"``: numpy per-image jitter and normalisation, AdamW's default loop);
-* **product**: the ``resnet-tiny-se`` backbone (dense 3x3 convolutions; ``--backbone`` to time another) with
-  the trainer's default ``step="fast"``.
+* **product**: the ``resnet-lean`` backbone (a 4x4 patch stem and dense 3x3 residual stages: docs/models.md;
+  ``--backbone`` to time another) with the trainer's default ``step="fast"``.
 
 Both run on the same images in the same run, interleaved block by block so that load from other work hits
 both alike. Each side runs in its own (spawned) process: the product's step changes process-wide settings
@@ -32,7 +32,8 @@ import typer
 from condo.errors import fail
 
 REFERENCE = {"backbone": "small", "step": "reference"}  # the training step before issue #16
-PRODUCT_BACKBONE = "resnet-tiny-se"  # the fast backbone of issue #16 (equal accuracy on posenet), with the fast step
+# the fast backbone of issue #16 (equal accuracy on both archs; ≥ 2x on the AVX2-only VM: docs/training.md)
+PRODUCT_BACKBONE = "resnet-lean"
 
 
 def _samples(tmp: Path, n: int = 64):

@@ -15,7 +15,7 @@ def test_bench_train_times_the_product_step_against_the_reference_in_one_run():
     assert result.exit_code == 0, result.output
     r = json.loads(result.output)["posenet 1 thread(s)"]
     assert (r["reference"]["backbone"], r["reference"]["step"]) == ("small", "reference")
-    assert (r["fast"]["backbone"], r["fast"]["step"]) == ("resnet-tiny-se", "fast")
+    assert (r["fast"]["backbone"], r["fast"]["step"]) == ("resnet-lean", "fast")
     assert r["reference"]["ms"] > 0 and r["fast"]["ms"] > 0
     assert r["speedup"] == pytest.approx(r["reference"]["ms"] / r["fast"]["ms"])
     assert r["reference"]["gflop_per_step"] > 0 and r["fast"]["gflop_per_step"] > 0
