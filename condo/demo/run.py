@@ -33,13 +33,13 @@ logger = logging.getLogger(__name__)
 
 
 default_conf: dict[str, Any] = {
-    "preset": "demo",  # server.data.synth preset: 2 training scans + night + winter snow, x 96 frames
+    "preset": "demo",  # server.data.synth preset: 2 training scans + heavy snow + night, x 192 frames
     "arch": "posenet",
     # Train-only (version 1), trained to convergence: the cosine schedule ends at max_iters (the demo's cap,
     # below server.training.MAX_ITERS because the scene is small), early stopping on the validation split
     # may end it sooner. 1 thread: the demo's own processes share the cores (docs/demo.md)
     "train": {"max_iters": 600, "batch_size": 16, "eval_every": 100, "patience": 5, "threads": 1,
-              "backbone": "small"},
+              "backbone": "resnet-lean"},
     # CONDO_ROUND_CONF: the round's budget is N * b * budget_multiplier / batch iterations (the paper's rule);
     # lr 1e-4, not the rounds' 3e-4: from a converged model 3e-4 doubled the training scans' validation error
     "round": {"budget_multiplier": 1.0, "lr": 1e-4, "threads": 1},
@@ -54,7 +54,7 @@ default_conf: dict[str, Any] = {
 QUICK: dict[str, Any] = {
     "preset": "smoke",  # 2 training scans + summer over-exposed + a short night scan, x 64 frames
     # 250 iterations: not converged (3 minutes allow no more), so the round keeps the rounds' own lr 3e-4
-    "train": {"max_iters": 250},
+    "train": {"max_iters": 250, "backbone": "small"},  # its table was measured with `small`
     "round": {"lr": 3e-4},
     "reveal": 1,  # the summer scan only: one round
 }

@@ -55,6 +55,8 @@ def _heavy_snow(scene: str, traj: dict, frames: int = LOOP_FRAMES) -> tuple:
 
 # The night scan of `smoke` is short: one scan that breaks SIFT, for the teacher's tests, at a sane render cost.
 SMOKE_NIGHT_FRAMES = 24
+# Frames per demo scan: 192 over 40 % of the loop, so each scan holds out two 16-frame chunks (docs/demo.md)
+DEMO_FRAMES = 192
 
 PRESETS: dict[str, dict] = {
     # smoke and demo cover 40 % of the loop with the same frame count as a long scan would use for all of
@@ -71,10 +73,11 @@ PRESETS: dict[str, dict] = {
     # 10 min with a Train-only model trained to convergence (docs/demo.md: the orders and scans measured)
     "demo": {
         "scenes": {"demo": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},
-        "scans": _partial_loop("demo", 96, lane_offset_m=0.6)[:2] + [
+        "scans": _partial_loop("demo", DEMO_FRAMES, lane_offset_m=0.6)[:2] + [
             _heavy_snow("demo", {"coverage": 0.4, "lane_offset_m": 1.0, "yaw_offset_deg": -8, "start_frac": 0.004},
-                        96),
-            _night("demo", {"coverage": 0.4, "lane_offset_m": 0.4, "yaw_offset_deg": -5, "start_frac": 0.002}, 96),
+                        DEMO_FRAMES),
+            _night("demo", {"coverage": 0.4, "lane_offset_m": 0.4, "yaw_offset_deg": -5, "start_frac": 0.002},
+                   DEMO_FRAMES),
         ],
     },
     "office-loop": {
