@@ -38,7 +38,7 @@ default_conf: dict[str, Any] = {
     # Train-only (version 1), trained to convergence: the cosine schedule ends at max_iters (the demo's cap,
     # below server.training.MAX_ITERS because the scene is small), early stopping on the validation split
     # may end it sooner. 1 thread: the demo's own processes share the cores (docs/demo.md)
-    "train": {"max_iters": 600, "batch_size": 16, "eval_every": 100, "patience": 5, "threads": 1,
+    "train": {"max_iters": 1200, "batch_size": 16, "eval_every": 100, "patience": 5, "threads": 1,
               "backbone": "resnet-lean"},
     # CONDO_ROUND_CONF: the round's budget is N * b * budget_multiplier / batch iterations (the paper's rule);
     # lr 1e-4, not the rounds' 3e-4: from a converged model 3e-4 doubled the training scans' validation error
