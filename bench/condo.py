@@ -148,14 +148,22 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
 
 def render(preset: str, data_dir: Path, seed: int) -> None:
     """The preset's world and scans at ``data_dir``, rendered once: ``--stage`` runs started side by side (one
-    per core) wait for the first one's render instead of drawing into the same folder together."""
+    per core) wait for the first one's render instead of drawing into the same folder together. A render
+    whose scans do not have the preset's frame counts (the preset changed since) is refused, not reused."""
     from server.data.synth import generate
+    from server.data.synth.presets import PRESETS as SYNTH_PRESETS
     from shared.durable import built
 
     with built(data_dir, marker=data_dir / "condo.json") as done:
         if not done:
             with progress_bar(f"synth {preset} (seed {seed})", None) as update:
                 generate(preset, data_dir, seed=seed, progress=lambda d, t: update(d, t))
+            return
+    rendered = [scan["num_frames"] for scan in json.loads((data_dir / "condo.json").read_text())["scans"]]
+    wanted = [scan["num_frames"] for _, scan in SYNTH_PRESETS[preset]["scans"]]
+    if rendered != wanted:  # the cache is keyed by preset name and seed: a changed preset must not reuse it
+        fail(f"{data_dir} was rendered by an older {preset!r} preset ({rendered} frames per scan, the preset now "
+             f"renders {wanted}): remove it or pass another --work")
 
 
 def command(

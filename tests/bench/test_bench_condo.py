@@ -311,3 +311,16 @@ def test_two_commands_on_one_work_dir_render_the_preset_and_build_a_stage_once(t
 def test_bad_stage_options_exit_2_with_a_message(tmp_path, args, message):
     result = CliRunner().invoke(app, ["bench", "condo", "--work", str(tmp_path), *args])
     assert result.exit_code == 2 and message in result.output
+
+
+def test_a_render_of_an_older_preset_is_refused_not_reused(smoke_dataset, tmp_path):
+    # the render cache is keyed by preset name and seed; one whose scans have other frame counts than the
+    # preset now renders came from an older preset, and a table built on it would be silently wrong
+    cached = tmp_path / "data" / "smoke-seed0"
+    cached.mkdir(parents=True)
+    manifest = json.loads((smoke_dataset / "condo.json").read_text())
+    manifest["scans"][0]["num_frames"] += 1
+    (cached / "condo.json").write_text(json.dumps(manifest))
+    result = CliRunner().invoke(app, ["bench", "condo", "--preset", "smoke", "--work", str(tmp_path),
+                                      "--stage", "train_only"])
+    assert result.exit_code == 2 and "older 'smoke' preset" in result.output
