@@ -149,9 +149,8 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
 def render(preset: str, data_dir: Path, seed: int) -> None:
     """The preset's world and scans at ``data_dir``, rendered once: ``--stage`` runs started side by side (one
     per core) wait for the first one's render instead of drawing into the same folder together. A render
-    whose scans do not have the preset's frame counts (the preset changed since) is refused, not reused."""
-    from server.data.synth import generate
-    from server.data.synth.presets import PRESETS as SYNTH_PRESETS
+    of an older version of the preset (`server.data.synth.stale_render`) is refused, not reused."""
+    from server.data.synth import generate, stale_render
     from shared.durable import built
 
     with built(data_dir, marker=data_dir / "condo.json") as done:
@@ -159,11 +158,10 @@ def render(preset: str, data_dir: Path, seed: int) -> None:
             with progress_bar(f"synth {preset} (seed {seed})", None) as update:
                 generate(preset, data_dir, seed=seed, progress=lambda d, t: update(d, t))
             return
-    rendered = [scan["num_frames"] for scan in json.loads((data_dir / "condo.json").read_text())["scans"]]
-    wanted = [scan["num_frames"] for _, scan in SYNTH_PRESETS[preset]["scans"]]
-    if rendered != wanted:  # the cache is keyed by preset name and seed: a changed preset must not reuse it
-        fail(f"{data_dir} was rendered by an older {preset!r} preset ({rendered} frames per scan, the preset now "
-             f"renders {wanted}): remove it or pass another --work")
+    why = stale_render(preset, json.loads((data_dir / "condo.json").read_text()))
+    if why is not None:  # the stages built on it are keyed by preset and seed too: a new --work redoes both
+        fail(f"{data_dir}: {why}; pass another --work (or remove it and {data_dir.parents[1]}/{preset}-seed{seed}-p*, "
+             f"the stages built on it)")
 
 
 def command(

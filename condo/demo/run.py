@@ -83,10 +83,14 @@ def prepare_dir(data_dir: Path, preset: str, seed: int) -> None:
                         f"pass a new --data-dir (only a dataset/ of the same preset and seed is reused)")
     meta = data_dir / "dataset" / "condo.json"
     if meta.is_file():
+        from server.data.synth import stale_render
+
         found = json.loads(meta.read_text())
-        if (found.get("preset"), found.get("seed")) != (preset, seed):
+        if found.get("seed") != seed:
             raise DemoError(f"{data_dir / 'dataset'} holds preset {found.get('preset')!r} seed "
                             f"{found.get('seed')}, not {preset!r} seed {seed}; pass a new --data-dir")
+        if (why := stale_render(preset, found)) is not None:
+            raise DemoError(f"{data_dir / 'dataset'}: {why}; pass a new --data-dir")
 
 
 def synthesize(steps: Steps, preset: str, out: Path, seed: int) -> Path:

@@ -63,7 +63,10 @@ def color_jitter_tensor(images: torch.Tensor, generator: torch.Generator, streng
     element by element: about 12 of the step's ~160 ms on the AVX2 VM. So each pass here is written
     over contiguous rows instead (the channel sum by hand, the grey image expanded to three channels, the
     per-channel constants tiled along a row): the same operations on the same values in the same order,
-    so the result is bit for bit what the broadcasting form gives (`tests/server/training/test_trainer.py`)."""
+    so the result is bit for bit what the broadcasting form gives (`tests/server/training/test_fast_step.py`).
+    ``images`` must be uint8: the conversion is then a copy, which the normalisation writes in place."""
+    if images.dtype != torch.uint8:
+        raise TypeError(f"color_jitter_tensor takes uint8 images, not {images.dtype}")
     x = images.to(dtype=torch.float32, memory_format=torch.channels_last)
     batch, _, h, w = x.shape
     if strength > 0:

@@ -4,10 +4,10 @@ Stages (each a small module with a ``default_conf``): textures -> world -> traje
 conditions -> render -> pipeline. Entry point: :func:`generate`.
 """
 
-from .pipeline import generate, render_frame
+from .pipeline import generate, render_frame, stale_render
 from .presets import INTRINSICS
 from .presets import PRESETS as _PRESET_SPECS
 
 PRESETS: tuple[str, ...] = tuple(_PRESET_SPECS)
 
-__all__ = ["generate", "render_frame", "PRESETS", "INTRINSICS"]
+__all__ = ["generate", "render_frame", "stale_render", "PRESETS", "INTRINSICS"]

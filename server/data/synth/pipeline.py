@@ -109,6 +109,20 @@ def write_pose(path: Path, c2w: np.ndarray) -> None:
     path.write_text("".join(" ".join(f"{x:.17g}" for x in row) + "\n" for row in c2w))
 
 
+def stale_render(preset: str, meta: dict) -> str | None:
+    """Why a render's ``condo.json`` (``meta``) is not what ``preset`` renders now, or None when it is: its
+    preset and its scans' roles and frame counts are compared (caches keyed by preset name and seed must not
+    reuse an older preset's render)."""
+    if meta.get("preset") != preset:
+        return f"it holds preset {meta.get('preset')!r}, not {preset!r}"
+    rendered = [(scan["role"], scan["num_frames"]) for scan in meta["scans"]]
+    wanted = [(scan["role"], scan["num_frames"]) for _, scan in PRESETS[preset]["scans"]]
+    if rendered != wanted:
+        return (f"it was rendered by an older {preset!r} preset (frames per scan {[n for _, n in rendered]}; "
+                f"the preset now renders {[n for _, n in wanted]})")
+    return None
+
+
 def generate(preset: str, out_dir: Path, seed: int = 0, progress: Callable[[int, int], None] | None = None,
              conf: dict | None = None) -> Path:
     """Generate a preset into out_dir; returns the path of condo.json.

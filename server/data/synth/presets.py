@@ -69,7 +69,7 @@ PRESETS: dict[str, dict] = {
                    SMOKE_NIGHT_FRAMES)],
     },
     # demo: the two spring training scans and two inference scans, heavy snow first (Train-only fails there,
-    # ~15 m), then night (street lights: the condition SIFT cannot label); 4 scans keep `make demo` within
+    # ~9 m), then night (street lights: the condition SIFT cannot label); 4 scans keep `make demo` within
     # 10 min with a Train-only model trained to convergence (docs/demo.md: the orders and scans measured)
     "demo": {
         "scenes": {"demo": {"kind": "outdoor", "builder": "block", "conf": _BLOCK_SMALL}},

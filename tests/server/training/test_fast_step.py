@@ -4,6 +4,7 @@ written row-wise for the CPU, exactly the broadcasting form's floats), and its o
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from server.training.samples import Sample
@@ -44,12 +45,22 @@ def test_the_row_wise_jitter_is_bit_for_bit_the_broadcasting_form():
 
 
 def test_the_image_cache_gives_the_fast_step_rgb_pixels_in_channels_last_memory(tmp_path):
-    trainer, samples = _trainer("fast", tmp_path)
-    paths = [s.image_path for s in samples]
+    trainer, _ = _trainer("fast", tmp_path)
+    rng = np.random.default_rng(2)
+    paths = []
+    for i in range(3):  # every channel different, so a BGR/RGB mix-up shows
+        paths.append(tmp_path / f"random{i}.png")
+        cv2.imwrite(str(paths[-1]), rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
     images = trainer.cache.batch_tensor(paths)
-    assert images.shape == (4, 3, 120, 160) and images.dtype == torch.uint8
+    assert images.shape == (3, 3, 120, 160) and images.dtype == torch.uint8
     assert images.is_contiguous(memory_format=torch.channels_last)
-    assert torch.equal(images, torch.from_numpy(trainer.cache.batch(paths)[..., ::-1].copy()).permute(0, 3, 1, 2))
+    bgr = np.stack([cv2.imread(str(p)) for p in paths])  # already 160x120: the cache does not resize them
+    assert torch.equal(images, torch.from_numpy(bgr[..., ::-1].copy()).permute(0, 3, 1, 2))
+
+
+def test_the_jitter_refuses_images_that_are_not_uint8():
+    with pytest.raises(TypeError, match="uint8"):
+        color_jitter_tensor(torch.zeros(1, 3, 4, 4), torch.Generator(), 0.4, MEAN, STD)
 
 
 def _trainer(step: str, tmp_path) -> tuple[Trainer, list[Sample]]:
