@@ -158,10 +158,10 @@ def render(preset: str, data_dir: Path, seed: int) -> None:
             with progress_bar(f"synth {preset} (seed {seed})", None) as update:
                 generate(preset, data_dir, seed=seed, progress=lambda d, t: update(d, t))
             return
-    why = stale_render(preset, json.loads((data_dir / "condo.json").read_text()))
+    why = stale_render(preset, seed, json.loads((data_dir / "condo.json").read_text()))
     if why is not None:  # the stages built on it are keyed by preset and seed too: a new --work redoes both
-        fail(f"{data_dir}: {why}; pass another --work (or remove it and {data_dir.parents[1]}/{preset}-seed{seed}-p*, "
-             f"the stages built on it)")
+        fail(f"{data_dir}: {why}; pass another --work (or remove it and "
+             f"{setting_dir(data_dir.parents[1], preset, seed)}, the stages built on it)")
 
 
 def command(

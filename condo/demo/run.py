@@ -85,11 +85,7 @@ def prepare_dir(data_dir: Path, preset: str, seed: int) -> None:
     if meta.is_file():
         from server.data.synth import stale_render
 
-        found = json.loads(meta.read_text())
-        if found.get("seed") != seed:
-            raise DemoError(f"{data_dir / 'dataset'} holds preset {found.get('preset')!r} seed "
-                            f"{found.get('seed')}, not {preset!r} seed {seed}; pass a new --data-dir")
-        if (why := stale_render(preset, found)) is not None:
+        if (why := stale_render(preset, seed, json.loads(meta.read_text()))) is not None:
             raise DemoError(f"{data_dir / 'dataset'}: {why}; pass a new --data-dir")
 
 

@@ -97,13 +97,19 @@ def test_a_used_demo_directory_is_refused_with_a_clear_message(tmp_path):
     assert "already holds a demo run" in result.stderr
 
 
-def test_a_dataset_of_an_older_preset_is_refused_not_reused(tmp_path, smoke_dataset):
-    # a dataset/ of the same preset and seed is reused; one whose scans have other frame counts than the
-    # preset now renders came from an older version of it, and the demo's table would be built on it
+@pytest.mark.parametrize("change, message", [
+    ({"seed": 1}, "seed 1, not 'smoke' seed 0"),
+    ({"frames": 1}, "older 'smoke' preset"),
+])
+def test_a_dataset_of_another_seed_or_an_older_preset_is_refused_not_reused(tmp_path, smoke_dataset, change,
+                                                                             message):
+    # a dataset/ of the same preset and seed is reused; one of another seed, or whose scans have other frame
+    # counts than the preset now renders (an older version of it), would put the demo's table on other data
     (tmp_path / "dataset").mkdir()
     meta = json.loads((smoke_dataset / "condo.json").read_text())
-    meta["scans"][0]["num_frames"] += 1
+    meta["seed"] += change.get("seed", 0)
+    meta["scans"][0]["num_frames"] += change.get("frames", 0)
     (tmp_path / "dataset" / "condo.json").write_text(json.dumps(meta))
     result = condo_demo("--quick", "--data-dir", str(tmp_path), timeout=60)
     assert result.returncode == 2
-    assert "older 'smoke' preset" in result.stderr
+    assert message in result.stderr

@@ -109,12 +109,12 @@ def write_pose(path: Path, c2w: np.ndarray) -> None:
     path.write_text("".join(" ".join(f"{x:.17g}" for x in row) + "\n" for row in c2w))
 
 
-def stale_render(preset: str, meta: dict) -> str | None:
-    """Why a render's ``condo.json`` (``meta``) is not what ``preset`` renders now, or None when it is: its
-    preset and its scans' roles and frame counts are compared (caches keyed by preset name and seed must not
-    reuse an older preset's render)."""
-    if meta.get("preset") != preset:
-        return f"it holds preset {meta.get('preset')!r}, not {preset!r}"
+def stale_render(preset: str, seed: int, meta: dict) -> str | None:
+    """Why a render's ``condo.json`` (``meta``) is not what ``generate(preset, seed=seed)`` renders now, or
+    None when it is: its preset, seed and its scans' roles and frame counts are compared (caches keyed by
+    preset name and seed must not reuse another render or an older version of the preset's)."""
+    if (meta.get("preset"), meta.get("seed")) != (preset, seed):
+        return f"it holds preset {meta.get('preset')!r} seed {meta.get('seed')}, not {preset!r} seed {seed}"
     rendered = [(scan["role"], scan["num_frames"]) for scan in meta["scans"]]
     wanted = [(scan["role"], scan["num_frames"]) for _, scan in PRESETS[preset]["scans"]]
     if rendered != wanted:
