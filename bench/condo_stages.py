@@ -176,9 +176,21 @@ class Bench:
         def quality(rows: list[dict]) -> dict:
             return {k: v for k, v in summarize_labels(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
 
-        per_scan = self.teacher_rows(teacher)
-        return quality([r for rows in per_scan.values() for r in rows]) | {
-            "scans": {scan: quality(rows) for scan, rows in per_scan.items()}}
+        def summary(per_scan: dict[str, list[dict]]) -> dict:
+            return quality([r for rows in per_scan.values() for r in rows]) | {
+                "scans": {scan: quality(rows) for scan, rows in per_scan.items()}}
+
+        return summary(self.teacher_rows(teacher)) | {"track": summary(self.track_rows(teacher))}
+
+    def track_rows(self, teacher: str) -> dict[str, list[dict]]:
+        """`teacher_rows` after the track check (`server.teacher.track`): each scan is one client whose
+        frames are captured every `FRAME_INTERVAL_S`."""
+        from server.data.synth.trajectory import FRAME_INTERVAL_S
+        from server.teacher.track import judge_rows
+
+        scene = {s.name: s.scene for s in self.inference_scans()}
+        return {name: judge_rows(rows, self.dataset.scene_extent_m[scene[name]], FRAME_INTERVAL_S)
+                for name, rows in self.teacher_rows(teacher).items()}
 
     @functools.cache  # noqa: B019  (one Bench per command; the rows are read once per teacher)
     def teacher_rows(self, teacher: str) -> dict[str, list[dict]]:

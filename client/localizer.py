@@ -16,6 +16,7 @@ newer versions. A client that talks to a server needs `signing_key=` (or opts in
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 import threading
 import time
@@ -219,7 +220,8 @@ class Localizer:
         return False
 
     def _metadata(self, metadata: dict[str, Any] | None, result: LocalizeResult | None) -> dict[str, Any]:
-        out: dict[str, Any] = {"captured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        # to the millisecond: the server's track check orders a client's uploads by it
+        out: dict[str, Any] = {"captured_at": dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")}
         if self.conf["client_id"]:
             out["client_id"] = self.conf["client_id"]
         if result is not None:

@@ -24,6 +24,7 @@ default_conf: dict[str, Any] = {
     "teacher_conf": {},  # passed to load_teacher
     "map_conf": {},  # passed to build_map
     "train_conf": {},  # passed to train_model (max_iters, backbone, seed, ...)
+    "track": None,  # the rounds' track check (`server.teacher.track` overrides, {} = its defaults); None: off
 }
 
 
@@ -94,7 +95,8 @@ def init_scene(settings: Settings, db: Database, name: str, dataset_dir: Path,
         train_model(dataset, conf["arch"], ckpt_dir,
                     {"scene": data_scene, **conf["train_conf"], "split_seed": split_seed}, progress)
     register_scene(db, name, dataset.root, teacher_kind=conf["teacher"], map_path=map_path, arch=conf["arch"],
-                   teacher_conf=conf["teacher_conf"], conf={"data_scene": data_scene}, split_seed=split_seed,
+                   teacher_conf=conf["teacher_conf"], split_seed=split_seed,
+                   conf={"data_scene": data_scene} | ({"track": conf["track"]} if conf["track"] is not None else {}),
                    settings=settings)
     from shared.checkpoint import read_manifest
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
 
 API_PREFIX = "/v1"
 METADATA_HEADER = "X-Condo-Metadata"  # JSON ImageMetadata for raw-body uploads
@@ -45,7 +45,9 @@ class ImageMetadata(BaseModel):
     model_config = ConfigDict(allow_inf_nan=False)
 
     client_id: str | None = Field(default=None, max_length=128)
-    captured_at: str | None = Field(default=None, description="ISO 8601 capture time")
+    captured_at: AwareDatetime | None = Field(default=None, description="ISO 8601 capture time with its UTC "
+                                              "offset (e.g. 2026-12-14T10:00:00.250Z); the track check orders a "
+                                              "client's uploads by it")
     intrinsics: IntrinsicsWire | None = None
     predicted_pose: PoseWire | None = Field(default=None, description="the client's own APR estimate")
     predicted_version: int | None = None

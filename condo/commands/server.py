@@ -155,6 +155,9 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
                                             "queries: xfeat+sift (the default: labels night and heavy snow) | sift "
                                             "(half the CPU per label, fails at night) | xfeat; docs/teacher.md"),
                seed: int = typer.Option(0, help="seed of training and of the held-out split"),
+               track: bool = typer.Option(False, "--track", help="rounds reject a label that disagrees with the "
+                                          "same client's neighbouring labels in time (uploads with client_id and "
+                                          "captured_at; docs/teacher.md, 'the track check')"),
                as_json: bool = typer.Option(False, "--json", help="print the published version as JSON")) -> None:
     """Build the scene's teacher map and Train-only model, and publish it as version 1.
 
@@ -186,7 +189,7 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
                              {"arch": arch, "teacher": teacher, "teacher_conf": tconf,
                               "map_conf": {"features": features},
                               "train_conf": {"max_iters": max_iters, "backbone": backbone, "seed": seed,
-                                             "split_seed": seed}},
+                                             "split_seed": seed}, "track": {} if track else None},
                              progress=update)
     except (DatabaseNotAtHead, SceneError, DatasetError, ValueError) as e:
         fail(str(e))

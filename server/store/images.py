@@ -52,7 +52,7 @@ def create_upload(session: Session, scene: str, blob: StoredBlob, meta: ImageMet
     image_id = conn.execute(sql.insert_image, {
         "scene": scene, "sha256": blob.sha256, "blob_path": blob.blob_path, "content_type": blob.content_type,
         "bytes": blob.size, "width": blob.width, "height": blob.height, "client_id": meta.client_id,
-        "metadata": meta.model_dump(exclude_none=True)}).scalar()  # `metadata`: the column of `Image.meta`
+        "metadata": meta.model_dump(mode="json", exclude_none=True)}).scalar()  # `metadata`: the column of `Image.meta`
     if image_id is not None:
         conn.execute(sql.insert_job, {"kind": LABEL_JOB, "scene": scene, "image_id": image_id})
         answer = ImageAccepted(id=image_id, scene=scene, sha256=blob.sha256, status=PENDING, duplicate=False)

@@ -30,8 +30,14 @@ from server.store.objects import ObjectStore
 from server.store.tables import (
     ACCEPTED_UNUSED,
     EVICTED,
+    LABEL_JOB,
     LABELLED,
+    LEASED,
+    PENDING,
+    QUEUED,
+    REJECTED,
     Image,
+    Job,
     Label,
     Round,
     RoundState,
@@ -59,6 +65,64 @@ def unused_ids(s: Session, scene: str) -> list[int]:
 
 def num_unused(s: Session, scene: str) -> int:
     return int(s.scalar(select(func.count()).select_from(Image).where(Image.scene == scene, *ACCEPTED_UNUSED)))
+
+
+def capture_time(image: Image) -> float | None:
+    """Seconds since the epoch of an upload's ``captured_at`` (the API stores it as ISO 8601 with an offset;
+    None when absent or, in a row from before the API checked it, unreadable)."""
+    import datetime as dt
+
+    text = (image.meta or {}).get("captured_at")
+    try:
+        return dt.datetime.fromisoformat(text).timestamp() if text else None
+    except (TypeError, ValueError):
+        return None
+
+
+def track_check(s: Session, scene: str, conf: dict, extent_m: float) -> tuple[list[int], list[int]]:
+    """The track check (`server.teacher.track`) on the scene's unused labels, inside the freezing
+    transaction: each unused accepted label with a client id and a capture time is compared with that
+    client's other accepted labels around it. Returns (rejected ids, held ids).
+
+    A rejected label's image becomes ``rejected`` (its label row ``accepted`` false, reason
+    ``track_inconsistent``, the pose kept for inspection). A label is *held* (left unused, so a later round
+    judges it) while an upload of the same client inside its window still waits for the teacher (an open
+    label job): its verdict could change when that label lands. An upload whose label job failed for good
+    is not waited for."""
+    from server.teacher.track import REASON, default_conf, residuals
+
+    conf = {**default_conf, **(conf or {})}
+    window = conf["window_s"]
+    unused = list(s.scalars(select(Image).where(Image.scene == scene, *ACCEPTED_UNUSED,
+                                                Image.client_id.is_not(None))))
+    rejected: list[int] = []
+    held: list[int] = []
+    for client in sorted({im.client_id for im in unused}):
+        mine = [im for im in unused if im.client_id == client and capture_time(im) is not None]
+        if not mine:
+            continue
+        rows = s.execute(select(Image, Label).join(Label, Label.image_id == Image.id).where(
+            Image.scene == scene, Image.client_id == client, Image.status.in_((LABELLED, EVICTED)),
+            Label.accepted.is_(True))).all()
+        track = sorted(((capture_time(im), im.id, label) for im, label in rows if capture_time(im) is not None),
+                       key=lambda x: (x[0], x[1]))
+        waiting = [capture_time(im) for im in s.scalars(
+            select(Image).join(Job, Job.image_id == Image.id).where(
+                Image.scene == scene, Image.client_id == client, Image.status == PENDING,
+                Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))]
+        waiting = np.array([t for t in waiting if t is not None])
+        times = np.array([t for t, _, _ in track])
+        res = residuals(times, np.array([label.t for _, _, label in track]), extent_m, conf)
+        verdict = {image_id: (t, r, label) for (t, image_id, label), r in zip(track, res, strict=True)}
+        for im in mine:
+            t, r, label = verdict[im.id]
+            if len(waiting) and np.any(np.abs(waiting - t) <= window):
+                held.append(im.id)
+            elif np.isfinite(r) and r > conf["max_residual"] * extent_m:
+                im.status, label.accepted = REJECTED, False
+                label.reason = f"{REASON}: {r:.3f} m from its neighbours' path"
+                rejected.append(im.id)
+    return sorted(rejected), sorted(held)
 
 
 def buffer_stats(s: Session, scene: Scene, capacity: Capacity) -> dict[str, Any]:

@@ -47,14 +47,22 @@ def queue(s: Session, scene: str, trigger: str) -> tuple[Job, bool]:
 
 
 def freeze(s: Session, job: Job, base_version: int, capacity: Capacity,
-           worker_id: str | None = None) -> Round | None:
+           worker_id: str | None = None, track: tuple[dict, float] | None = None) -> Round | None:
     """The round row of a job's first claim: its new images frozen, the reservoir updated, its pool fixed.
     None when there is nothing new (the caller finishes the job as skipped).
 
-    Under the scene's row lock (the caller holds the job's): two round jobs of one scene never freeze the
-    same images, and the reservoir's counter on the scene row is updated by one transaction at a time."""
+    ``track`` (the scene's track-check conf and its extent in metres; None: off): first the unused labels
+    go through `pool.track_check`, whose rejections leave the pool and whose held labels wait for a later
+    round. Under the scene's row lock (the caller holds the job's): two round jobs of one scene never freeze
+    the same images, and the reservoir's counter on the scene row is updated by one transaction at a time."""
     lock_scene(s, job.scene)
-    new_ids = pool.unused_ids(s, job.scene)
+    held: set[int] = set()
+    if track is not None:
+        rejected, waiting = pool.track_check(s, job.scene, *track)
+        held = set(waiting)
+        db_job = s.get(Job, job.id)  # what the check did, on the job (the dashboard's job list shows params)
+        db_job.params = {**(db_job.params or {}), "track_rejected": len(rejected), "track_held": len(held)}
+    new_ids = [i for i in pool.unused_ids(s, job.scene) if i not in held]
     if not new_ids:
         return None
     row = Round(scene=job.scene, trigger=(job.params or {}).get("trigger", "auto"), base_version=base_version,

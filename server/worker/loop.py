@@ -44,6 +44,9 @@ class SceneContext:
         self.split = split(self.dataset, self.data_scene, scene.split_seed)  # the seed the scene was set up with
         self.train_frames, self.validation = self.split.train, self.split.validation
         self.round_conf = (scene.conf or {}).get("round_conf", {})
+        # the track check's conf (`server.teacher.track`; None: off) and the scale its threshold is of
+        self.track = (scene.conf or {}).get("track")
+        self.extent_m = self.dataset.scene_extent_m[self.data_scene]
         self._scene = scene
         self._teacher = None
 

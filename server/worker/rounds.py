@@ -83,8 +83,10 @@ def freeze(worker, job: Job) -> Round | None:
             s.expunge(row)
             return row
         base = registry.latest(s, job.scene)
+        ctx = worker.scene(job.scene)
+        track = (ctx.track, ctx.extent_m) if ctx.track is not None else None
         row = round_rows.freeze(s, db_job, base.version, worker.settings.replay_capacity,
-                                worker_id=worker.id) if base else None
+                                worker_id=worker.id, track=track) if base else None
         if row is None:
             jobs.finish(s, job.id, worker.id, DONE,
                         "skipped: " + ("no published version" if base is None else "no new labelled images"))

@@ -190,7 +190,7 @@ async def _write(writer: group_commit.GroupWriter, fn):
 
 def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
     digest = hashlib.sha256(scene.encode() + b"\0" + bytes.fromhex(sha256_hex) + b"\0")
-    digest.update(json.dumps(meta.model_dump(exclude_none=True), sort_keys=True).encode())
+    digest.update(json.dumps(meta.model_dump(mode="json", exclude_none=True), sort_keys=True).encode())
     return digest.hexdigest()
 
 

@@ -21,6 +21,10 @@ default_conf = {
     "sweep_deg": 0.0,       # slow sinusoidal look left/right (amplitude)
 }
 
+# The capture interval a scan's consecutive frames stand for (2 Hz: frames ≈ 0.2 m apart at walking pace);
+# what the track check (`server.teacher.track`) takes as their capture times
+FRAME_INTERVAL_S = 0.5
+
 
 def look_rotation(forward: np.ndarray) -> np.ndarray:
     """R_wc with columns (right, down, forward) for a z-up world, no roll."""

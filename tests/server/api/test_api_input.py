@@ -120,7 +120,9 @@ def test_untyped_multipart_image_part_is_typed_from_its_bytes(client, png):
 @pytest.mark.parametrize("meta", [
     '{"intrinsics": {"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": NaN, "cy": 24}}',
     '{"predicted_pose": {"t": [Infinity, 0, 0], "q": [1, 0, 0, 0]}}',
-    '{"client_id": "a", "extra": -Infinity}', "[]", '"text"'])
+    '{"client_id": "a", "extra": -Infinity}', "[]", '"text"',
+    '{"captured_at": "2026-12-14T10:00:00"}',  # no UTC offset: which instant is it?
+    '{"captured_at": "yesterday"}'])
 def test_metadata_that_is_not_strict_imagemetadata_json_is_422(client, db, settings, jpeg, meta):
     r = client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg",
                                                 "X-Condo-Metadata": meta})

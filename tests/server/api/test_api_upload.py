@@ -48,6 +48,7 @@ def test_raw_jpeg_is_stored_with_a_label_job(client, db, settings, jpeg):
     assert image.sha256 == body["sha256"] and image.client_id == "phone-1" and (image.width, image.height) == (64, 48)
     assert (settings.blob_dir / image.blob_path).read_bytes() == jpeg
     assert job.kind == "label" and job.state == "queued"
+    assert image.meta["captured_at"] == "2026-12-14T10:00:00Z"  # kept as ISO 8601, for the track check
 
 
 def test_multipart_png_with_metadata_part(client, db, png):

@@ -1,0 +1,72 @@
+"""The track check (`server.teacher.track`): a label must sit on the path the same client's other labels
+trace around it in time; it only ever rejects, and only with neighbours on both sides."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.teacher.track import REASON, default_conf, judge, judge_rows, residuals
+
+EXTENT = 45.0  # m: the threshold is 0.004 x this = 0.18 m
+LIMIT = default_conf["max_residual"] * EXTENT
+
+
+def _walk(n: int = 25, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A client walking a gentle curve at 0.4 m/s, one frame every 0.5 s, labels 2 cm noisy."""
+    t = np.arange(n) * 0.5
+    path = np.stack([0.4 * t, 0.02 * t**2, np.full(n, 1.6)], 1)
+    return t, path + np.random.default_rng(seed).normal(0, 0.02, (n, 3))
+
+
+def test_right_labels_along_a_smooth_path_all_pass():
+    t, p = _walk()
+    assert judge(t, p, EXTENT) == [None] * len(t)
+
+
+def test_a_near_miss_label_is_rejected_though_its_neighbours_are_right():
+    t, p = _walk()
+    p[12] += [0.0, 0.35, 0.0]  # 0.35 m sideways: the kind of confident near miss the frame gate accepts
+    verdict = judge(t, p, EXTENT)
+    assert verdict[12] == REASON
+    assert verdict.count(REASON) == 1
+
+
+def test_one_wrong_neighbour_does_not_reject_the_right_labels_beside_it():
+    t, p = _walk()
+    p[12] += [0.0, 1.2, 0.0]
+    r = residuals(t, p, EXTENT)
+    assert r[11] < LIMIT and r[13] < LIMIT  # the robust fit down-weights frame 12 when judging its neighbours
+    assert r[12] > LIMIT
+
+
+def test_a_label_without_neighbours_on_both_sides_gets_no_verdict():
+    t, p = _walk()
+    p[0] += [0.0, 2.0, 0.0]  # the first frame: the model would have to extrapolate
+    r = residuals(t, p, EXTENT)
+    assert np.isnan(r[0])
+    assert judge(t, p, EXTENT)[0] is None
+
+
+def test_a_label_with_too_few_neighbours_in_its_window_gets_no_verdict():
+    t = np.array([0.0, 10.0, 20.0, 30.0])  # one upload every 10 s: farther apart than the 4 s window
+    p = np.array([[0, 0, 1.6], [4, 0, 1.6], [9, 3, 1.6], [12, 0, 1.6]], float)
+    assert np.isnan(residuals(t, p, EXTENT)).all()
+
+
+def test_the_verdict_does_not_depend_on_the_order_labels_are_given_in():
+    t, p = _walk()
+    p[7] += [0.3, 0.0, 0.0]
+    order = np.random.default_rng(1).permutation(len(t))
+    assert np.allclose(residuals(t[order], p[order], EXTENT), residuals(t, p, EXTENT)[order], equal_nan=True)
+
+
+def test_rows_of_a_scan_keep_rejections_and_turn_inconsistent_acceptances_into_rejections():
+    t, p = _walk()
+    p[12] += [0.0, 0.5, 0.0]
+    rows = [{"frame": i, "accepted": True, "reason": None, "t": p[i].tolist()} for i in range(len(t))]
+    rows[5] = {"frame": 5, "accepted": False, "reason": "too_few_inliers"}
+    out = judge_rows(rows, EXTENT, frame_interval_s=0.5)
+    assert out[12]["accepted"] is False and out[12]["reason"] == REASON
+    assert out[5] == rows[5]  # a rejection passes through, and is no neighbour
+    assert [r["accepted"] for k, r in enumerate(out) if k not in (5, 12)] == [True] * (len(t) - 2)
+    assert rows[12]["accepted"] is True  # the input rows are not changed

@@ -1,0 +1,135 @@
+"""The rounds' track check (`server.store.pool.track_check`, scene conf ``track``): when a round freezes its
+new images, a label off the path of the same client's other labels is rejected, a label whose window still
+has an upload waiting for the teacher is held for a later round, and uploads without a client id or a
+capture time are judged as before. Real uploads through the app into real SQLite."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+
+import numpy as np
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+from worker_helpers import ADMIN, CLIENT
+
+from server.api.app import create_app
+from server.core.config import Settings
+from server.core.db import Database
+from server.data.scans import load_dataset
+from server.store import rounds
+from server.store.tables import DONE, LABEL_JOB, LABELLED, REJECTED, Image, Job, Label, Scene
+from server.teacher.track import REASON
+
+START = dt.datetime(2026, 12, 22, 9, 0, tzinfo=dt.UTC)
+WRONG = 6  # the frame whose label is 0.5 m off
+
+
+def _upload(settings: Settings, frames, client: str | None) -> list[int]:
+    """Each frame's bytes, as one client capturing a frame every 0.5 s (None: no metadata); image ids."""
+    ids = []
+    with TestClient(create_app(settings)) as http:
+        for k, f in enumerate(frames):
+            meta = {} if client is None else {
+                "client_id": client, "captured_at": (START + dt.timedelta(seconds=0.5 * k)).isoformat()}
+            r = http.post("/v1/scenes/smoke/images", content=f.image_path.read_bytes(),
+                          headers={"Authorization": f"Bearer {CLIENT}", "Content-Type": "image/png",
+                                   "X-Condo-Metadata": json.dumps(meta)})
+            assert r.status_code == 201, r.text
+            ids.append(r.json()["id"])
+    return ids
+
+
+def _label(db: Database, ids: list[int], frames, skip: tuple[int, ...] = ()) -> None:
+    """What the teacher would write: the ground-truth pose, frame WRONG's moved 0.5 m sideways."""
+    with db.write() as s:
+        for k, (image_id, f) in enumerate(zip(ids, frames, strict=True)):
+            if k in skip:
+                continue
+            t = f.pose.t + (np.array([0.0, 0.5, 0.0]) if k == WRONG else 0.0)
+            s.add(Label(image_id=image_id, accepted=True, t=t.tolist(), q=f.pose.q.tolist()))
+            s.get(Image, image_id).status = LABELLED
+            for job in s.scalars(select(Job).where(Job.kind == LABEL_JOB, Job.image_id == image_id)):
+                job.state = DONE
+
+
+def _freeze(db: Database, extent_m: float):
+    with db.write() as s:
+        job = Job(kind="round", scene="smoke")
+        s.add(job)
+        s.flush()
+        row = rounds.freeze(s, job, base_version=1, capacity=None, track=({}, extent_m))
+        job = s.get(Job, job.id)
+        job.state = DONE  # as if trained: the scene may open its next round
+        return (list(row.image_ids) if row else []), dict(job.params or {})
+
+
+def _setting(data_dir, smoke_dataset):
+    settings = Settings(data_dir=data_dir, client_tokens=CLIENT, admin_token=ADMIN, auto_rounds=False,
+                        _env_file=None)
+    dataset = load_dataset(smoke_dataset)
+    frames = dataset.by_role("inference")[0].frames[:13]
+    return settings, Database(settings.db_url), frames, dataset.scene_extent_m["smoke"]
+
+
+def test_a_label_off_its_clients_path_is_rejected_when_the_round_freezes(data_dir, smoke_dataset):
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames)
+    frozen, params = _freeze(db, extent)
+    assert frozen == [i for k, i in enumerate(ids) if k != WRONG]
+    assert params["track_rejected"] == 1
+    with db.session() as s:
+        assert s.get(Image, ids[WRONG]).status == REJECTED
+        label = s.get(Label, ids[WRONG])
+        assert label.accepted is False and label.reason.startswith(REASON)
+
+
+def test_a_label_waits_while_a_neighbour_of_its_client_is_still_with_the_teacher(data_dir, smoke_dataset):
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames, skip=(7,))  # frame 7's label job is still queued
+    frozen, params = _freeze(db, extent)
+    waiting = {k for k in range(len(frames)) if k != 7 and abs(k - 7) * 0.5 <= 4.0}  # within its 4 s window
+    assert frozen == [i for k, i in enumerate(ids) if k not in waiting | {7}]
+    assert params["track_held"] == len(waiting)
+    _label(db, ids, frames, skip=tuple(k for k in range(len(frames)) if k != 7))
+    frozen, _ = _freeze(db, extent)  # the next round judges them, now with frame 7 as a neighbour
+    assert frozen == [i for k, i in enumerate(ids) if k in waiting | {7} and k != WRONG]
+
+
+def test_uploads_without_a_client_or_a_capture_time_are_not_judged(data_dir, smoke_dataset):
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    ids = _upload(settings, frames, None)
+    _label(db, ids, frames)
+    frozen, params = _freeze(db, extent)
+    assert frozen == ids
+    assert params["track_rejected"] == 0
+
+
+def test_scene_init_with_track_turns_the_check_on_for_the_rounds(data_dir, smoke_dataset):
+    from server.bootstrap import register_scene
+    from server.worker import Worker
+
+    settings, db, _, extent = _setting(data_dir, smoke_dataset)
+    with db.session() as s:
+        scene = s.get(Scene, "smoke")
+        assert "track" not in (scene.conf or {})  # off unless asked for
+    register_scene(db, "smoke", smoke_dataset, teacher_kind="hloc", map_path=None, arch="posenet",
+                   conf={"data_scene": "smoke", "track": {}}, settings=settings)
+    ctx = Worker(settings, db).scene("smoke")
+    assert ctx.track == {} and ctx.extent_m == extent
+
+
+def test_an_upload_whose_label_job_failed_for_good_is_not_waited_for(data_dir, smoke_dataset):
+    from server.store.tables import FAILED
+
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames, skip=(7,))
+    with db.write() as s:
+        for job in s.scalars(select(Job).where(Job.kind == LABEL_JOB, Job.image_id == ids[7])):
+            job.state = FAILED  # used up its attempts: its image stays pending, with no teacher coming
+    frozen, params = _freeze(db, extent)
+    assert params["track_held"] == 0
+    assert frozen == [i for k, i in enumerate(ids) if k not in (7, WRONG)]
