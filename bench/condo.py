@@ -190,6 +190,8 @@ def command(
     train_iterated: bool = typer.Option(False, "--train-iterated",
                                         help="train the iterated Re-trains (one after every step) instead of "
                                              "counting their iterations by the budget rule"),
+    track: bool = typer.Option(False, "--track", help="rounds learn only from the labels that pass the track "
+                                                     "check (each scan one client at 2 Hz; docs/teacher.md)"),
     seeds: str = typer.Option(None, "--seeds", help="several seeds, comma-separated (e.g. 0,1): the main "
                                                     "table per seed, then mean and spread; overrides --seed"),
     stage: str = typer.Option(None, "--stage", help="build only this stage of the main table (and what it "
@@ -235,7 +237,7 @@ def command(
             render(preset, data_dir, s)
         bench = Bench(data_dir, setting_dir(work, name, s), arch, s,
                       {"max_iters": max_iters, "backbone": backbone, "threads": threads,
-                       "batch_size": batch_size}, quiet=False, teacher_features=teacher_features)
+                       "batch_size": batch_size}, quiet=False, teacher_features=teacher_features, track=track)
         if stage is not None:
             done = {"preset": name, "arch": arch} | stage_only(bench, stage, teacher)
             results.append(done | {"seconds": {**bench.seconds, "total": round(time.time() - started, 1)}})

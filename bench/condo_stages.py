@@ -43,12 +43,13 @@ class Bench:
     """One benchmark setting: a dataset, an architecture, a work directory of cached stages."""
 
     def __init__(self, data_dir: Path, work: Path, arch: str, seed: int, train_conf: dict, quiet: bool,
-                 teacher_features: str | None = None):
+                 teacher_features: str | None = None, track: bool = False):
         from server.data.scans import load_dataset, split
         from server.teacher.mapping import features_name
 
         # local features of the map teachers (hloc, retrieval); an unknown name fails here, before any stage runs
         self.teacher_features = features_name(teacher_features)
+        self.track = track  # the rounds learn from the labels the track check keeps (`track_rows`)
 
         self.dataset = load_dataset(data_dir)
         self.work, self.arch, self.seed, self.quiet = work, arch, seed, quiet
@@ -107,6 +108,11 @@ class Bench:
 
         return teacher + (self.features_suffix if teacher in MAP_TEACHERS else "")
 
+    def label_key(self, teacher: str) -> str:
+        """The cache name of what learns from a teacher's labels (rounds, Re-train on them): `teacher_key`,
+        + ``-track`` when they pass the track check first. The labels' own cache is the same either way."""
+        return self.teacher_key(teacher) + ("-track" if self.track else "")
+
     def map_path(self, scene: str) -> Path:
         return self.work / f"map-{scene}{self.features_suffix}.npz"
 
@@ -160,7 +166,7 @@ class Bench:
         from server.training.samples import Sample
         from shared.geometry import Pose
 
-        raw = self.teacher_rows(teacher)
+        raw = self.track_rows(teacher) if self.track else self.teacher_rows(teacher)
         out = {}
         for scan in self.inference_scans():
             frames = {f.index: f for f in scan.frames}
@@ -253,7 +259,7 @@ class Bench:
         from server.training.samples import samples_from_frames
         from shared.checkpoint import read_manifest
 
-        tag = f"condo-{self.teacher_key(teacher)}" + (f"-budget{multiplier:g}" if multiplier != 1 else "") + \
+        tag = f"condo-{self.label_key(teacher)}" + (f"-budget{multiplier:g}" if multiplier != 1 else "") + \
             (f"-replay{replay_fraction:g}" if replay_fraction != 1 else "")
         labels = self.teacher_labels(teacher)
         parent = self.train_only()
@@ -344,7 +350,7 @@ class Bench:
     def retrain_teacher(self, teacher: str) -> Path:
         """From scratch on S ∪ Δ with the teacher's labels (``--retrain-teacher``)."""
         pool = [x for scan_labels in self.teacher_labels(teacher).values() for x in scan_labels]
-        return self.retrain(f"retrain_teacher-{self.teacher_key(teacher)}", self.labelled() + pool, {})
+        return self.retrain(f"retrain_teacher-{self.label_key(teacher)}", self.labelled() + pool, {})
 
     def ground_truth_pool(self) -> list:
         """Δ with ground truth: every revealed frame of every inference scan."""

@@ -65,6 +65,32 @@ def test_label_quality_is_measured_against_ground_truth(bench_run):
     assert set(scans) == set(bench_run[0]["teacher_accepted"]) and sum(v["n"] for v in scans.values()) == labels["n"]
 
 
+def test_label_quality_reports_the_track_check_beside_the_frame_gate(bench_run):
+    labels = bench_run[0]["teacher_labels"]
+    track = labels["track"]  # the same frames, judged again: the check can only reject
+    assert set(track["scans"]) == set(labels["scans"])
+    for scan, frame_gate in labels["scans"].items():
+        assert track["scans"][scan]["n"] == frame_gate["n"]
+        assert track["scans"][scan]["accepted_rate"] <= frame_gate["accepted_rate"]
+
+
+def test_with_track_the_rounds_learn_only_from_the_labels_the_track_check_keeps(smoke_dataset, tmp_path):
+    from bench.condo import Bench
+
+    def bench(track: bool) -> Bench:
+        return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": CAP, "backbone": "small"}, quiet=True,
+                     track=track)
+
+    plain, tracked = bench(False), bench(True)
+    # ground truth + ~0.5 m of noise: many labels sit off the path their neighbours trace
+    every = {s: len(v) for s, v in plain.teacher_labels("noisy-gt").items()}
+    kept = {s: len(v) for s, v in tracked.teacher_labels("noisy-gt").items()}
+    assert all(0 < kept[s] < every[s] for s in every)
+    dropped = [r for rows in tracked.track_rows("noisy-gt").values() for r in rows if not r["accepted"]]
+    assert {r["reason"] for r in dropped} == {"track_inconsistent"}  # noisy-gt itself rejects nothing
+    assert (plain.label_key("noisy-gt"), tracked.label_key("noisy-gt")) == ("noisy-gt", "noisy-gt-track")
+
+
 def test_replay_sweep_reports_every_fraction_and_the_full_buffer_is_the_main_run(bench_run):
     result, _, _, _ = bench_run
     assert list(result["replay_sweep"]) == ["0.1", "0.25", "0.5", "1"]
