@@ -79,46 +79,58 @@ def capture_time(image: Image) -> float | None:
         return None
 
 
+def _unused_tracked(s: Session, scene: str) -> dict[str, list[Image]]:
+    """Unused accepted labels with a client id and a capture time, by client."""
+    out: dict[str, list[Image]] = {}
+    for im in s.scalars(select(Image).where(Image.scene == scene, *ACCEPTED_UNUSED, Image.client_id.is_not(None))
+                        .order_by(Image.id)):
+        if capture_time(im) is not None:
+            out.setdefault(im.client_id, []).append(im)
+    return out
+
+
+def held_ids(s: Session, scene: str, conf: dict | None = None) -> set[int]:
+    """Unused labels the track check must not judge yet: an upload of the same client within the check's
+    ``window_s`` still waits for the teacher (an open label job), and its label could change the verdict.
+    An upload whose label job failed for good is not waited for."""
+    from server.teacher.track import default_conf
+
+    window = {**default_conf, **(conf or {})}["window_s"]
+    held: set[int] = set()
+    for client, mine in _unused_tracked(s, scene).items():
+        waiting = np.array([t for t in map(capture_time, s.scalars(
+            select(Image).join(Job, Job.image_id == Image.id).where(
+                Image.scene == scene, Image.client_id == client, Image.status == PENDING,
+                Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))) if t is not None])
+        if len(waiting):
+            held.update(im.id for im in mine if np.any(np.abs(waiting - capture_time(im)) <= window))
+    return held
+
+
 def track_check(s: Session, scene: str, conf: dict, extent_m: float) -> tuple[list[int], list[int]]:
     """The track check (`server.teacher.track`) on the scene's unused labels, inside the freezing
-    transaction: each unused accepted label with a client id and a capture time is compared with that
-    client's other accepted labels around it. Returns (rejected ids, held ids).
+    transaction: each unused accepted label with a client id and a capture time, unless held
+    (`held_ids`), is compared with that client's other accepted labels around it (those earlier rounds
+    used included). Returns (rejected ids, held ids).
 
     A rejected label's image becomes ``rejected`` (its label row ``accepted`` false, reason
-    ``track_inconsistent``, the pose kept for inspection). A label is *held* (left unused, so a later round
-    judges it) while an upload of the same client inside its window still waits for the teacher (an open
-    label job): its verdict could change when that label lands. An upload whose label job failed for good
-    is not waited for."""
+    ``track_inconsistent``, the pose kept for inspection); a held one stays unused for a later round."""
     from server.teacher.track import REASON, default_conf, residuals
 
     conf = {**default_conf, **(conf or {})}
-    window = conf["window_s"]
-    unused = list(s.scalars(select(Image).where(Image.scene == scene, *ACCEPTED_UNUSED,
-                                                Image.client_id.is_not(None))))
+    held = held_ids(s, scene, conf)
     rejected: list[int] = []
-    held: list[int] = []
-    for client in sorted({im.client_id for im in unused}):
-        mine = [im for im in unused if im.client_id == client and capture_time(im) is not None]
-        if not mine:
-            continue
+    for client, mine in _unused_tracked(s, scene).items():
         rows = s.execute(select(Image, Label).join(Label, Label.image_id == Image.id).where(
             Image.scene == scene, Image.client_id == client, Image.status.in_((LABELLED, EVICTED)),
             Label.accepted.is_(True))).all()
-        track = sorted(((capture_time(im), im.id, label) for im, label in rows if capture_time(im) is not None),
-                       key=lambda x: (x[0], x[1]))
-        waiting = [capture_time(im) for im in s.scalars(
-            select(Image).join(Job, Job.image_id == Image.id).where(
-                Image.scene == scene, Image.client_id == client, Image.status == PENDING,
-                Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))]
-        waiting = np.array([t for t in waiting if t is not None])
-        times = np.array([t for t, _, _ in track])
-        res = residuals(times, np.array([label.t for _, _, label in track]), extent_m, conf)
-        verdict = {image_id: (t, r, label) for (t, image_id, label), r in zip(track, res, strict=True)}
+        track = [(capture_time(im), im.id, label) for im, label in rows if capture_time(im) is not None]
+        res = residuals(np.array([t for t, _, _ in track]), np.array([label.t for _, _, label in track]),
+                        extent_m, conf)
+        verdict = {image_id: (r, label) for (_, image_id, label), r in zip(track, res, strict=True)}
         for im in mine:
-            t, r, label = verdict[im.id]
-            if len(waiting) and np.any(np.abs(waiting - t) <= window):
-                held.append(im.id)
-            elif np.isfinite(r) and r > conf["max_residual"] * extent_m:
+            r, label = verdict[im.id]
+            if im.id not in held and np.isfinite(r) and r > conf["max_residual"] * extent_m:
                 im.status, label.accepted = REJECTED, False
                 label.reason = f"{REASON}: {r:.3f} m from its neighbours' path"
                 rejected.append(im.id)

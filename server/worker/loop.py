@@ -172,8 +172,11 @@ class Worker:
         """A round job for every scene with enough new accepted labels and none open."""
         queued = 0
         with self.db.write() as s:
-            for scene in s.scalars(select(Scene.name)).all():
+            for scene, conf in s.execute(select(Scene.name, Scene.conf)).all():
                 unused = pool.num_unused(s, scene)
+                track = (conf or {}).get("track")
+                if track is not None and unused >= self.settings.round_min_new:
+                    unused -= len(pool.held_ids(s, scene, track))  # the freeze would leave them for later
                 if unused >= self.settings.round_min_new and rounds.queue(s, scene, "auto")[1]:
                     queued += 1
                     logger.info("queued a round for %s (%d new labels)", scene, unused)

@@ -133,3 +133,19 @@ def test_an_upload_whose_label_job_failed_for_good_is_not_waited_for(data_dir, s
     frozen, params = _freeze(db, extent)
     assert params["track_held"] == 0
     assert frozen == [i for k, i in enumerate(ids) if k not in (7, WRONG)]
+
+
+def test_held_labels_do_not_count_towards_an_automatic_round(data_dir, smoke_dataset):
+    from server.bootstrap import register_scene
+    from server.worker import Worker
+
+    settings, db, frames, _ = _setting(data_dir, smoke_dataset)
+    settings = settings.model_copy(update={"round_min_new": 5})
+    register_scene(db, "smoke", smoke_dataset, teacher_kind="hloc", map_path=None, arch="posenet",
+                   conf={"data_scene": "smoke", "track": {}}, settings=settings)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames, skip=(7,))  # 12 new labels, every one within 4 s of frame 7, still queued
+    worker = Worker(settings, db)
+    assert worker.queue_rounds() == 0  # a round now would freeze none of them
+    _label(db, ids, frames, skip=tuple(k for k in range(len(frames)) if k != 7))
+    assert worker.queue_rounds() == 1
