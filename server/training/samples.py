@@ -37,35 +37,31 @@ def read_image(path: Path) -> np.ndarray:
 class ImageCache:
     """Decoded images at the network's input size (uint8), read once: a round revisits each many times.
 
-    ``batch`` gives HxWx3 BGR arrays (evaluation, the reference step); ``batch_tensor`` gives the same
-    pixels as a uint8 [B, 3, h, w] RGB tensor (channels-last), each image converted once (the fast step
-    augments on it)."""
+    Each image is kept once, as h x w x 3 RGB. ``batch`` gives HxWx3 BGR arrays (evaluation, the reference
+    step: a BGR view of each, stacked); ``batch_tensor`` gives the same pixels as a uint8 [B, 3, h, w] RGB
+    tensor laid out channels-last (the fast step augments on it)."""
 
     def __init__(self, preprocess_conf: dict):
         self.conf = preprocess_conf
-        self._images: dict[Path, np.ndarray] = {}
-        self._tensors: dict[Path, torch.Tensor] = {}
+        self._rgb: dict[Path, np.ndarray] = {}
+
+    def _load(self, path: Path) -> np.ndarray:
+        rgb = self._rgb.get(path)
+        if rgb is None:
+            rgb = np.ascontiguousarray(resize_for_model(read_image(path), self.conf)[:, :, ::-1])
+            self._rgb[path] = rgb
+        return rgb
 
     def get(self, path: Path) -> np.ndarray:
-        image = self._images.get(path)
-        if image is None:
-            image = resize_for_model(read_image(path), self.conf)
-            self._images[path] = image
-        return image
+        """h x w x 3 BGR, as cv2 decodes (a view of the cached RGB: do not write to it)."""
+        return self._load(path)[:, :, ::-1]
 
     def batch(self, paths: list[Path]) -> np.ndarray:
         return np.stack([self.get(p) for p in paths])
 
     def batch_tensor(self, paths: list[Path]) -> torch.Tensor:
         """uint8 [B, 3, h, w] RGB (channel order of the normalised input) of ``paths``, laid out channels-last
-        in memory (each image is kept as h x w x 3 RGB), the layout the fast step computes in: converting it
-        to float32 is then one straight pass, not a transposing copy (6.6 of a posetransformer step's ~155 ms
+        in memory (the cache keeps h x w x 3 RGB), the layout the fast step computes in: converting it to
+        float32 is then one straight pass, not a transposing copy (6.6 of a posetransformer step's ~155 ms
         on the AVX2 VM)."""
-        out = []
-        for p in paths:
-            x = self._tensors.get(p)
-            if x is None:
-                x = torch.from_numpy(np.ascontiguousarray(self.get(p)[:, :, ::-1]))
-                self._tensors[p] = x
-            out.append(x)
-        return torch.stack(out).permute(0, 3, 1, 2)
+        return torch.from_numpy(np.stack([self._load(p) for p in paths])).permute(0, 3, 1, 2)

@@ -56,6 +56,8 @@ def test_the_image_cache_gives_the_fast_step_rgb_pixels_in_channels_last_memory(
     assert images.is_contiguous(memory_format=torch.channels_last)
     bgr = np.stack([cv2.imread(str(p)) for p in paths])  # already 160x120: the cache does not resize them
     assert torch.equal(images, torch.from_numpy(bgr[..., ::-1].copy()).permute(0, 3, 1, 2))
+    assert np.array_equal(trainer.cache.batch(paths), bgr)  # the reference step's BGR: the same pixels,
+    assert len(trainer.cache._rgb) == 3                      # from the one copy the cache keeps of each image
 
 
 def test_the_jitter_refuses_images_that_are_not_uint8():
