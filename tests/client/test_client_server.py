@@ -272,3 +272,25 @@ def test_localize_samples_images_into_the_upload_queue(server, checkpoints, imag
             loc.localize(body)
         assert loc.flush(30)
     assert server.image_count() == 3
+
+
+def test_uploads_carry_their_client_and_an_offset_aware_capture_time(server, image_bgr, tmp_path):
+    import datetime as dt
+
+    from sqlalchemy import select
+
+    from server.store.tables import Image
+
+    server.start()
+    before = dt.datetime.now(dt.UTC)
+    with Localizer(server.url, server.scene, token=server.token, cache_dir=tmp_path / "cache",
+                   signing_key=server.signing_key, poll_interval_s=3600, conf=FAST_RETRY) as loc:
+        for body in distinct_jpegs(image_bgr, 2):
+            loc.upload(body, {"client_id": "robot-1"})
+        assert loc.flush(30)
+    with server.db.session() as s:
+        rows = list(s.scalars(select(Image).order_by(Image.id)))
+    times = [dt.datetime.fromisoformat(im.meta["captured_at"]) for im in rows]  # what the track check reads
+    assert [im.client_id for im in rows] == ["robot-1", "robot-1"]
+    # to the millisecond (a time cut to the second would fall before `before`)
+    assert before - dt.timedelta(milliseconds=1) <= times[0] <= times[1] <= dt.datetime.now(dt.UTC)
