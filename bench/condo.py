@@ -27,6 +27,7 @@ from typing import Any
 import typer
 
 from bench import condo_compute as compute
+from bench import condo_labels as labels_
 from bench import condo_report as report
 from bench import condo_scenes as scenes_
 from bench import condo_sweeps as sweeps
@@ -87,7 +88,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
         "retrain_gt": errors_of(bench.evaluate(retrain_gt)),
         "budget_b": train_only["budget_b"],
         "teacher_accepted": {s: len(v) for s, v in labels.items()},
-        "teacher_labels": bench.label_quality(teacher),
+        "teacher_labels": labels_.quality(bench, teacher),
         "rounds": [{k: r.get(k, 0) for k in ("round", "scan", "iterations", "num_new", "num_labels")} |
                    errors_of(r["evaluation"]) |
                    {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
@@ -133,7 +134,7 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
     if stage == "train_only":
         path = bench.train_only()
     elif stage == "labels":
-        out["teacher_labels"] = bench.label_quality(teacher)
+        out["teacher_labels"] = labels_.quality(bench, teacher)
         return out
     elif stage == "condo":
         path = bench.condo(teacher)["final"]

@@ -18,12 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from bench import condo_compute as compute
+from bench import condo_labels as labels_
 from bench import condo_scenes as scenes_
 from condo.progress import progress_bar
 from shared.durable import built
-
-NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6° off, many times hloc's error
-
 
 # bumped whenever what a stage may see changes, so no cache of an older protocol is reused
 # (2: the teacher's map holds no held-out frame; ConDo's S is Train-only's S, validation chunks excluded;
@@ -166,7 +164,7 @@ class Bench:
         from server.training.samples import Sample
         from shared.geometry import Pose
 
-        raw = self.track_rows(teacher) if self.track else self.teacher_rows(teacher)
+        raw = labels_.track_rows(self, teacher) if self.track else self.teacher_rows(teacher)
         out = {}
         for scan in self.inference_scans():
             frames = {f.index: f for f in scan.frames}
@@ -174,68 +172,14 @@ class Bench:
                               for r in raw[scan.name] if r["accepted"]]
         return out
 
-    def label_quality(self, teacher: str) -> dict:
-        """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together, and
-        per scan under ``scans`` (each condition's rates: the teacher's goals are per condition)."""
-        from server.teacher.accuracy import summarize_labels
-
-        def quality(rows: list[dict]) -> dict:
-            return {k: v for k, v in summarize_labels(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
-
-        def summary(per_scan: dict[str, list[dict]]) -> dict:
-            return quality([r for rows in per_scan.values() for r in rows]) | {
-                "scans": {scan: quality(rows) for scan, rows in per_scan.items()}}
-
-        return summary(self.teacher_rows(teacher)) | {"track": summary(self.track_rows(teacher))}
-
-    def track_rows(self, teacher: str) -> dict[str, list[dict]]:
-        """`teacher_rows` after the track check (`server.teacher.track`): each scan is one client whose
-        frames are captured every `FRAME_INTERVAL_S`."""
-        from server.data.synth.trajectory import FRAME_INTERVAL_S
-        from server.teacher.track import judge_rows
-
-        scene = {s.name: s.scene for s in self.inference_scans()}
-        return {name: judge_rows(rows, self.dataset.scene_extent_m[scene[name]], FRAME_INTERVAL_S)
-                for name, rows in self.teacher_rows(teacher).items()}
-
     @functools.cache  # noqa: B019  (one Bench per command; the rows are read once per teacher)
     def teacher_rows(self, teacher: str) -> dict[str, list[dict]]:
         """`evaluate_teacher`'s rows per inference scan: the labels and, against ground truth, their quality."""
         cache = self.work / f"labels-{self.teacher_key(teacher)}.json"
         with built(cache) as done:
             if not done:
-                self._label(teacher, cache)
+                labels_.label(self, teacher, cache)
         return json.loads(cache.read_text())
-
-    def _label(self, teacher: str, cache: Path) -> None:
-        """Label every inference scan's learnable frames with ``teacher`` (its map built first) into ``cache``."""
-        from server.teacher.accuracy import evaluate_teacher
-        from server.teacher.teachers import MAP_TEACHERS, build_map, load_teacher
-        from shared.durable import atomic_write
-
-        key = self.teacher_key(teacher)
-        rows: dict[str, list] = {}
-        for scene in self.scenes():
-            teacher_conf = {"allow_ground_truth": True} if "gt" in teacher else {}
-            if teacher == "noisy-gt":
-                teacher_conf.update(NOISY_GT)
-            map_path = None
-            if teacher in MAP_TEACHERS:
-                map_path = self.map_path(scene)
-                with built(map_path) as done:
-                    if not done:
-                        with progress_bar(f"map {scene}", None, not self.quiet) as update, self.timer("map"):
-                            build_map(self.dataset, map_path, scene, {"features": self.teacher_features},
-                                      progress=update, split_seed=self.seed)
-            model = load_teacher(teacher, map_path=map_path, dataset=self.dataset, conf=teacher_conf)
-            for scan in [s for s in self.inference_scans() if s.scene == scene]:
-                learn = self.split.revealed_of(scan.name)
-                with progress_bar(f"label {scan.name} ({key})", len(learn), not self.quiet) as update:
-                    with self.timer("teacher"):
-                        summary = evaluate_teacher(model, learn, self.dataset.intrinsics,
-                                                   self.dataset.scene_extent_m[scene], progress=update)
-                rows[scan.name] = summary["rows"]
-        atomic_write(cache, json.dumps(rows).encode())
 
     def evaluate(self, ckpt: Path) -> dict:
         """Held-out errors pooled over the scenes the checkpoint has a head for."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from bench import condo_labels as labels_
 from bench.condo_report import errors_of
 
 
@@ -27,7 +28,7 @@ def run(bench: Any, sweep: str, teacher: str, multipliers: list[float], teachers
         for kind in teachers:
             run = bench.condo(kind)
             out["teacher_sweep"][kind] = {**errors_of(run["rounds"][-1]["evaluation"]),
-                                          "labels": bench.label_quality(kind)}
+                                          "labels": labels_.quality(bench, kind)}
     elif sweep == "replay":
         out["replay_sweep"] = {}
         for f in fractions:

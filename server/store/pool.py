@@ -79,25 +79,28 @@ def capture_time(image: Image) -> float | None:
         return None
 
 
-def _unused_tracked(s: Session, scene: str) -> dict[str, list[Image]]:
-    """Unused accepted labels with a client id and a capture time, by client."""
+def _tracked(s: Session, scene: str, ids: list[int] | None) -> dict[str, list[Image]]:
+    """Unused accepted labels (those of ``ids`` only, when given) with a client id and a capture time, by
+    client."""
+    query = select(Image).where(Image.scene == scene, *ACCEPTED_UNUSED, Image.client_id.is_not(None))
+    if ids is not None:
+        query = query.where(Image.id.in_(ids))
     out: dict[str, list[Image]] = {}
-    for im in s.scalars(select(Image).where(Image.scene == scene, *ACCEPTED_UNUSED, Image.client_id.is_not(None))
-                        .order_by(Image.id)):
+    for im in s.scalars(query.order_by(Image.id)):
         if capture_time(im) is not None:
             out.setdefault(im.client_id, []).append(im)
     return out
 
 
-def held_ids(s: Session, scene: str, conf: dict | None = None) -> set[int]:
-    """Unused labels the track check must not judge yet: an upload of the same client within the check's
-    ``window_s`` still waits for the teacher (an open label job), and its label could change the verdict.
-    An upload whose label job failed for good is not waited for."""
+def held_ids(s: Session, scene: str, conf: dict | None = None, ids: list[int] | None = None) -> set[int]:
+    """Unused labels (of ``ids``, when given) the track check must not judge yet: an upload of the same
+    client within the check's ``window_s`` still waits for the teacher (an open label job), and its label
+    could change the verdict. An upload whose label job failed for good is not waited for."""
     from server.teacher.track import default_conf
 
     window = {**default_conf, **(conf or {})}["window_s"]
     held: set[int] = set()
-    for client, mine in _unused_tracked(s, scene).items():
+    for client, mine in _tracked(s, scene, ids).items():
         waiting = np.array([t for t in map(capture_time, s.scalars(
             select(Image).join(Job, Job.image_id == Image.id).where(
                 Image.scene == scene, Image.client_id == client, Image.status == PENDING,
@@ -107,9 +110,10 @@ def held_ids(s: Session, scene: str, conf: dict | None = None) -> set[int]:
     return held
 
 
-def track_check(s: Session, scene: str, conf: dict, extent_m: float) -> tuple[list[int], list[int]]:
-    """The track check (`server.teacher.track`) on the scene's unused labels, inside the freezing
-    transaction: each unused accepted label with a client id and a capture time, unless held
+def track_check(s: Session, scene: str, conf: dict, extent_m: float,
+                ids: list[int]) -> tuple[list[int], list[int]]:
+    """The track check (`server.teacher.track`) on the unused labels ``ids`` a round is about to freeze,
+    inside the freezing transaction: each one with a client id and a capture time, unless held
     (`held_ids`), is compared with that client's other accepted labels around it (those earlier rounds
     used included). Returns (rejected ids, held ids).
 
@@ -118,19 +122,24 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float) -> tuple[li
     from server.teacher.track import REASON, default_conf, residuals
 
     conf = {**default_conf, **(conf or {})}
-    held = held_ids(s, scene, conf)
+    held = held_ids(s, scene, conf, ids)
     rejected: list[int] = []
-    for client, mine in _unused_tracked(s, scene).items():
+    for client, mine in _tracked(s, scene, ids).items():
+        judged = [im for im in mine if im.id not in held]
+        if not judged:
+            continue
         rows = s.execute(select(Image, Label).join(Label, Label.image_id == Image.id).where(
             Image.scene == scene, Image.client_id == client, Image.status.in_((LABELLED, EVICTED)),
             Label.accepted.is_(True))).all()
-        track = [(capture_time(im), im.id, label) for im, label in rows if capture_time(im) is not None]
-        res = residuals(np.array([t for t, _, _ in track]), np.array([label.t for _, _, label in track]),
-                        extent_m, conf)
-        verdict = {image_id: (r, label) for (_, image_id, label), r in zip(track, res, strict=True)}
-        for im in mine:
-            r, label = verdict[im.id]
-            if im.id not in held and np.isfinite(r) and r > conf["max_residual"] * extent_m:
+        track = [(im.id, capture_time(im), label) for im, label in rows if capture_time(im) is not None]
+        position = {image_id: k for k, (image_id, _, _) in enumerate(track)}
+        res = residuals(np.array([t for _, t, _ in track]),
+                        np.array([label.t if label.t is not None else [np.nan] * 3 for _, _, label in track],
+                                 dtype=np.float64),
+                        extent_m, conf, targets=np.array([position[im.id] for im in judged]))
+        for im in judged:
+            r, label = res[position[im.id]], track[position[im.id]][2]
+            if np.isfinite(r) and r > conf["max_residual"] * extent_m:
                 im.status, label.accepted = REJECTED, False
                 label.reason = f"{REASON}: {r:.3f} m from its neighbours' path"
                 rejected.append(im.id)

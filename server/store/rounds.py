@@ -56,13 +56,13 @@ def freeze(s: Session, job: Job, base_version: int, capacity: Capacity,
     round. Under the scene's row lock (the caller holds the job's): two round jobs of one scene never freeze
     the same images, and the reservoir's counter on the scene row is updated by one transaction at a time."""
     lock_scene(s, job.scene)
-    held: set[int] = set()
-    if track is not None:
-        rejected, waiting = pool.track_check(s, job.scene, *track)
-        held = set(waiting)
+    new_ids = pool.unused_ids(s, job.scene)  # read once: on PostgreSQL a label may land meanwhile
+    if track is not None and new_ids:
+        rejected, held = pool.track_check(s, job.scene, *track, new_ids)
+        out = set(rejected) | set(held)
+        new_ids = [i for i in new_ids if i not in out]
         db_job = s.get(Job, job.id)  # what the check did, on the job (the dashboard's job list shows params)
         db_job.params = {**(db_job.params or {}), "track_rejected": len(rejected), "track_held": len(held)}
-    new_ids = [i for i in pool.unused_ids(s, job.scene) if i not in held]
     if not new_ids:
         return None
     row = Round(scene=job.scene, trigger=(job.params or {}).get("trigger", "auto"), base_version=base_version,

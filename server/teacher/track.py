@@ -10,10 +10,11 @@ rejected (``"track_inconsistent"``) when its position sits farther from that fit
 ``max_residual`` × the scene's extent.
 
 The check only ever rejects: a frame without enough neighbours (fewer than ``min_neighbours``, or none on
-one side: the model would extrapolate) keeps the single-frame gate's decision, and a rejected label never
-becomes a neighbour. It reads positions only; a label off by rotation alone is the single-frame gate's to
-judge. It assumes uploads dense in time relative to the motion (the presets' scans are 2 Hz at walking
-pace, frames ≈ 0.2 m apart); a client that uploads one frame a minute gets no verdict, not a wrong one.
+one side: the model would extrapolate) keeps the single-frame gate's decision, and a label rejected before
+(by the frame gate, or by an earlier check) is no neighbour. It reads positions only; a label off by
+rotation alone is the single-frame gate's to judge. It assumes uploads dense in time relative to the
+motion (the presets' scans stand for 2 Hz at a slow walk, frames ≈ 0.15 m apart); a client that uploads
+one frame a minute gets no verdict, not a wrong one.
 """
 
 from __future__ import annotations
@@ -33,32 +34,51 @@ default_conf = {
 REASON = "track_inconsistent"
 
 
-def residuals(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None) -> np.ndarray:
+def residuals(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None,
+              targets: np.ndarray | None = None) -> np.ndarray:
     """(N,) distance (m) of each label from the path its neighbours predict at its time; NaN where the
-    label has no verdict (too few neighbours, or none on one side).
+    label has no verdict: too few neighbours, none on one side, a neighbour at the very same time (a clock
+    that ticks in whole seconds cannot order a 2 Hz client's frames), or a non-finite position (which is
+    no neighbour either).
 
-    ``times`` (N,) seconds of one client's accepted labels (any order, distinct), ``positions`` (N, 3)
-    camera centres in the scene's frame."""
+    ``times`` (N,) seconds of one client's accepted labels (any order), ``positions`` (N, 3) camera centres
+    in the scene's frame; ``targets``: the indices to judge (default: all; the others only serve as
+    neighbours)."""
     conf = {**default_conf, **(conf or {})}
     t = np.asarray(times, dtype=np.float64)
     p = np.asarray(positions, dtype=np.float64).reshape(len(t), 3)
-    floor = 0.1 * conf["max_residual"] * extent_m  # the robust scale never below a tenth of the threshold
     out = np.full(len(t), np.nan)
-    for i in range(len(t)):
-        dt = t - t[i]
-        near = (np.abs(dt) <= conf["window_s"]) & (np.arange(len(t)) != i)
-        if near.sum() < conf["min_neighbours"] or not ((dt[near] < 0).any() and (dt[near] > 0).any()):
+    usable = np.isfinite(t) & np.isfinite(p).all(axis=1)
+    index = np.flatnonzero(usable)[np.argsort(t[usable], kind="stable")]  # usable labels by time
+    ts = t[index]
+    floor = 0.1 * conf["max_residual"] * extent_m  # the robust scale never below a tenth of the threshold
+    for i in range(len(t)) if targets is None else np.asarray(targets, dtype=np.int64):
+        if not usable[i]:
             continue
-        x, y = dt[near], p[near]
-        A = np.vander(x, conf["degree"] + 1)  # highest power first: the constant term is the last column
-        w = np.ones(len(x))
-        for _ in range(conf["iterations"]):
-            coef, *_ = np.linalg.lstsq(A * w[:, None], y * w[:, None], rcond=None)
-            r = np.linalg.norm(A @ coef - y, axis=1)
-            sigma = max(1.4826 * float(np.median(r)), floor)
-            w = np.sqrt(np.minimum(1.0, conf["huber_k"] * sigma / np.maximum(r, 1e-12)))
-        out[i] = float(np.linalg.norm(coef[-1] - p[i]))  # the fit at dt = 0
+        lo = int(np.searchsorted(ts, t[i] - conf["window_s"], side="left"))
+        hi = int(np.searchsorted(ts, t[i] + conf["window_s"], side="right"))
+        near = index[lo:hi]
+        near = near[near != i]
+        dt = t[near] - t[i]
+        if len(near) < conf["min_neighbours"] or not ((dt < 0).any() and (dt > 0).any()) or (dt == 0).any():
+            continue
+        out[i] = _fit_residual(dt, p[near], p[i], conf, floor)
     return out
+
+
+def _fit_residual(dt: np.ndarray, y: np.ndarray, at: np.ndarray, conf: dict, floor: float) -> float:
+    """Distance of ``at`` from the robust polynomial fit of ``y`` (K, 3) over ``dt`` (K,), evaluated at 0."""
+    A = np.vander(dt, conf["degree"] + 1)  # highest power first: the constant term is the last column
+    w = np.ones(len(dt))
+    for _ in range(conf["iterations"]):
+        try:
+            coef, *_ = np.linalg.lstsq(A * w[:, None], y * w[:, None], rcond=None)
+        except np.linalg.LinAlgError:
+            return float("nan")
+        r = np.linalg.norm(A @ coef - y, axis=1)
+        sigma = max(1.4826 * float(np.median(r)), floor)
+        w = np.sqrt(np.minimum(1.0, conf["huber_k"] * sigma / np.maximum(r, 1e-12)))
+    return float(np.linalg.norm(coef[-1] - at))
 
 
 def judge(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None) -> list[str | None]:

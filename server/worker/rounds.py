@@ -69,6 +69,8 @@ def run_round_job(worker, job: Job, renewing) -> None:
 
 def freeze(worker, job: Job) -> Round | None:
     """The job's round row: created on first claim (freezing its inputs), reused on re-claim."""
+    ctx = worker.scene(job.scene)  # loaded (a dataset read, on a cold worker) before the write lock is taken
+    track = (ctx.track, ctx.extent_m) if ctx.track is not None else None
     with worker.db.write() as s:
         # the scene row, then the job row (FOR UPDATE on PostgreSQL; the order every round path takes): a
         # worker that took over an expired lease waits here, then sees this one's round row or its loss
@@ -83,8 +85,6 @@ def freeze(worker, job: Job) -> Round | None:
             s.expunge(row)
             return row
         base = registry.latest(s, job.scene)
-        ctx = worker.scene(job.scene)
-        track = (ctx.track, ctx.extent_m) if ctx.track is not None else None
         row = round_rows.freeze(s, db_job, base.version, worker.settings.replay_capacity,
                                 worker_id=worker.id, track=track) if base else None
         if row is None:

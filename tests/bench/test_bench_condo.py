@@ -76,6 +76,7 @@ def test_label_quality_reports_the_track_check_beside_the_frame_gate(bench_run):
 
 def test_with_track_the_rounds_learn_only_from_the_labels_the_track_check_keeps(smoke_dataset, tmp_path):
     from bench.condo import Bench
+    from bench.condo_labels import track_rows
 
     def bench(track: bool) -> Bench:
         return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": CAP, "backbone": "small"}, quiet=True,
@@ -86,7 +87,7 @@ def test_with_track_the_rounds_learn_only_from_the_labels_the_track_check_keeps(
     every = {s: len(v) for s, v in plain.teacher_labels("noisy-gt").items()}
     kept = {s: len(v) for s, v in tracked.teacher_labels("noisy-gt").items()}
     assert all(0 < kept[s] < every[s] for s in every)
-    dropped = [r for rows in tracked.track_rows("noisy-gt").values() for r in rows if not r["accepted"]]
+    dropped = [r for rows in track_rows(tracked, "noisy-gt").values() for r in rows if not r["accepted"]]
     assert {r["reason"] for r in dropped} == {"track_inconsistent"}  # noisy-gt itself rejects nothing
     assert (plain.label_key("noisy-gt"), tracked.label_key("noisy-gt")) == ("noisy-gt", "noisy-gt-track")
 

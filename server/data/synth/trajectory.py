@@ -21,7 +21,7 @@ default_conf = {
     "sweep_deg": 0.0,       # slow sinusoidal look left/right (amplitude)
 }
 
-# The capture interval a scan's consecutive frames stand for (2 Hz: frames ≈ 0.2 m apart at walking pace);
+# The capture interval a scan's consecutive frames stand for (2 Hz: frames ≈ 0.15 m apart, a slow walk);
 # what the track check (`server.teacher.track`) takes as their capture times
 FRAME_INTERVAL_S = 0.5
 

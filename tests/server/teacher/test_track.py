@@ -70,3 +70,26 @@ def test_rows_of_a_scan_keep_rejections_and_turn_inconsistent_acceptances_into_r
     assert out[5] == rows[5]  # a rejection passes through, and is no neighbour
     assert [r["accepted"] for k, r in enumerate(out) if k not in (5, 12)] == [True] * (len(t) - 2)
     assert rows[12]["accepted"] is True  # the input rows are not changed
+
+
+def test_labels_whose_clock_ticks_in_whole_seconds_get_no_verdict():
+    t, p = _walk()
+    p[12] += [0.0, 0.5, 0.0]
+    r = residuals(np.floor(t), p, EXTENT)  # a 2 Hz client stamping whole seconds: pairs share a time
+    assert np.isnan(r).all()  # the frames cannot be ordered, so nothing is judged (and nothing right lost)
+
+
+def test_a_label_without_a_finite_position_is_neither_judged_nor_a_neighbour():
+    t, p = _walk()
+    p[12] = np.nan
+    r = residuals(t, p, EXTENT)
+    assert np.isnan(r[12]) and np.isfinite(np.delete(r, 12)[2:-2]).all()
+    assert (np.delete(r, 12)[2:-2] < LIMIT).all()
+
+
+def test_only_the_targets_are_judged_and_the_others_serve_as_neighbours():
+    t, p = _walk()
+    p[12] += [0.0, 0.5, 0.0]
+    r = residuals(t, p, EXTENT, targets=np.array([12, 13]))
+    assert r[12] > LIMIT and r[13] < LIMIT
+    assert np.isnan(np.delete(r, [12, 13])).all()

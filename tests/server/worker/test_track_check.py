@@ -9,6 +9,7 @@ import datetime as dt
 import json
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 from worker_helpers import ADMIN, CLIENT
@@ -107,18 +108,38 @@ def test_uploads_without_a_client_or_a_capture_time_are_not_judged(data_dir, smo
     assert params["track_rejected"] == 0
 
 
-def test_scene_init_with_track_turns_the_check_on_for_the_rounds(data_dir, smoke_dataset):
+@pytest.mark.parametrize("track", [{}, None])
+def test_the_worker_runs_the_check_only_for_a_scene_set_up_with_it(data_dir, smoke_dataset, track):
     from server.bootstrap import register_scene
+    from server.store import jobs
     from server.worker import Worker
+    from server.worker.rounds import freeze
 
-    settings, db, _, extent = _setting(data_dir, smoke_dataset)
-    with db.session() as s:
-        scene = s.get(Scene, "smoke")
-        assert "track" not in (scene.conf or {})  # off unless asked for
+    settings, db, frames, _ = _setting(data_dir, smoke_dataset)
     register_scene(db, "smoke", smoke_dataset, teacher_kind="hloc", map_path=None, arch="posenet",
-                   conf={"data_scene": "smoke", "track": {}}, settings=settings)
-    ctx = Worker(settings, db).scene("smoke")
-    assert ctx.track == {} and ctx.extent_m == extent
+                   conf={"data_scene": "smoke"} | ({"track": track} if track is not None else {}), settings=settings)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames)
+    worker = Worker(settings, db)
+    with db.write() as s:
+        rounds.queue(s, "smoke", "admin")
+    with db.session() as s:
+        job = jobs.claim(s, "round", worker.id, 60)[0]
+        assert jobs.start(s, job.id, worker.id, 60)
+    row = freeze(worker, job)  # server.worker.rounds: the scene's conf decides
+    assert (ids[WRONG] in row.image_ids) is (track is None)
+
+
+def test_init_scene_with_track_stores_the_check_in_the_scene_conf(data_dir, smoke_dataset):
+    from server.bootstrap import init_scene
+
+    settings, db, _, _ = _setting(data_dir, smoke_dataset)
+    init_scene(settings, db, "tracked", smoke_dataset,
+               {"teacher": "gt", "teacher_conf": {"allow_ground_truth": True}, "track": {"window_s": 2.0},
+                "train_conf": {"max_iters": 2, "backbone": "small"}})
+    with db.session() as s:
+        assert s.get(Scene, "tracked").conf["track"] == {"window_s": 2.0}
+        assert "track" not in (s.get(Scene, "smoke").conf or {})  # off unless asked for
 
 
 def test_an_upload_whose_label_job_failed_for_good_is_not_waited_for(data_dir, smoke_dataset):

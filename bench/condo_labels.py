@@ -1,0 +1,72 @@
+"""The teacher's labels in `condo bench condo`: labelling every inference scan's learnable frames (the
+`labels` stage, cached by `Bench.teacher_rows`), their quality against ground truth, and the track check
+over them (`server.teacher.track`; each scan stands for one client)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from condo.progress import progress_bar
+from shared.durable import built
+
+NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6° off, many times hloc's error
+
+
+def label(bench, teacher: str, cache: Path) -> None:
+    """Label every inference scan's learnable frames of ``bench`` (a `Bench`) with ``teacher`` (its map
+    built first) into ``cache``."""
+    from server.teacher.accuracy import evaluate_teacher
+    from server.teacher.teachers import MAP_TEACHERS, build_map, load_teacher
+    from shared.durable import atomic_write
+
+    key = bench.teacher_key(teacher)
+    rows: dict[str, list] = {}
+    for scene in bench.scenes():
+        teacher_conf = {"allow_ground_truth": True} if "gt" in teacher else {}
+        if teacher == "noisy-gt":
+            teacher_conf.update(NOISY_GT)
+        map_path = None
+        if teacher in MAP_TEACHERS:
+            map_path = bench.map_path(scene)
+            with built(map_path) as done:
+                if not done:
+                    with progress_bar(f"map {scene}", None, not bench.quiet) as update, bench.timer("map"):
+                        build_map(bench.dataset, map_path, scene, {"features": bench.teacher_features},
+                                  progress=update, split_seed=bench.seed)
+        model = load_teacher(teacher, map_path=map_path, dataset=bench.dataset, conf=teacher_conf)
+        for scan in [s for s in bench.inference_scans() if s.scene == scene]:
+            learn = bench.split.revealed_of(scan.name)
+            with progress_bar(f"label {scan.name} ({key})", len(learn), not bench.quiet) as update:
+                with bench.timer("teacher"):
+                    summary = evaluate_teacher(model, learn, bench.dataset.intrinsics,
+                                               bench.dataset.scene_extent_m[scene], progress=update)
+            rows[scan.name] = summary["rows"]
+    atomic_write(cache, json.dumps(rows).encode())
+
+
+def quality(bench, teacher: str) -> dict:
+    """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together, and
+    per scan under ``scans`` (each condition's rates: the teacher's goals are per condition); the same
+    after the track check under ``track``."""
+    from server.teacher.accuracy import summarize_labels
+
+    def rates(rows: list[dict]) -> dict:
+        return {k: v for k, v in summarize_labels(rows).items() if k not in ("ms_per_query", "cpu_ms_per_query")}
+
+    def summary(per_scan: dict[str, list[dict]]) -> dict:
+        return rates([r for rows in per_scan.values() for r in rows]) | {
+            "scans": {scan: rates(rows) for scan, rows in per_scan.items()}}
+
+    return summary(bench.teacher_rows(teacher)) | {"track": summary(track_rows(bench, teacher))}
+
+
+def track_rows(bench, teacher: str) -> dict[str, list[dict]]:
+    """`Bench.teacher_rows` after the track check (`server.teacher.track`): each scan is one client whose
+    frames are captured every `FRAME_INTERVAL_S`."""
+    from server.data.synth.trajectory import FRAME_INTERVAL_S
+    from server.teacher.track import judge_rows
+
+    scene = {s.name: s.scene for s in bench.inference_scans()}
+    return {name: judge_rows(rows, bench.dataset.scene_extent_m[scene[name]], FRAME_INTERVAL_S)
+            for name, rows in bench.teacher_rows(teacher).items()}
