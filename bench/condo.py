@@ -147,6 +147,30 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
                   "iterations_run": manifest.get("iterations_run", manifest["iterations"])}
 
 
+def claim_stages(stages: Path, data_dir: Path) -> None:
+    """The stage caches under ``stages`` (map, labels, models) belong to one dataset: the first command to use
+    them records the sha256 of its ``condo.json`` in ``stages/dataset.sha256``; a later command whose dataset
+    differs (a preset rendered again after it changed, or another dataset under the same name) is refused
+    with exit 2 rather than served stages built on the other one. Caches from before this record adopt the
+    dataset they are used with next. A dataset without ``condo.json`` is not checked."""
+    import hashlib
+
+    from shared.durable import atomic_write, built
+
+    manifest = data_dir / "condo.json"
+    if not manifest.is_file():
+        return
+    digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
+    record = stages / "dataset.sha256"
+    with built(record) as done:
+        if not done:
+            atomic_write(record, (digest + "\n").encode())
+            return
+    if record.read_text().strip() != digest:
+        fail(f"{stages} holds stages built on another version of {data_dir} (its condo.json differs from the "
+             f"one recorded in {record.name}); remove {stages} or pass another --work")
+
+
 def render(preset: str, data_dir: Path, seed: int) -> None:
     """The preset's world and scans at ``data_dir``, rendered once: ``--stage`` runs started side by side (one
     per core) wait for the first one's render instead of drawing into the same folder together. A render
@@ -236,6 +260,7 @@ def command(
         if data is None:  # each seed renders its own world and trajectories
             data_dir = work / "data" / f"{preset}-seed{s}"
             render(preset, data_dir, s)
+        claim_stages(setting_dir(work, name, s), data_dir)
         bench = Bench(data_dir, setting_dir(work, name, s), arch, s,
                       {"max_iters": max_iters, "backbone": backbone, "threads": threads,
                        "batch_size": batch_size}, quiet=False, teacher_features=teacher_features, track=track)

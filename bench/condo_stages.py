@@ -3,9 +3,10 @@ ConDo's rounds over the reveal schedule and the from-scratch Re-trains (`Bench`)
 
 A rerun with the same settings only redoes what is missing, so a sweep reuses the Train-only model, the map
 and the labels. The cache is keyed by names (arch, backbone, cap, teacher, budget, fraction) and by
-`PROTOCOL`, not by the full training conf. Each stage checks and fills its cache under an exclusive lock
-(`shared.durable.built`), so two commands on one ``--work`` (``--stage``, one per core) never train the same
-stage twice: the second waits for the first and reads its result.
+`PROTOCOL`, not by the full training conf; the folder records which dataset it was built on
+(`bench.condo.claim_stages`: another version of it is refused). Each stage checks and fills its cache
+under an exclusive lock (`shared.durable.built`), so two commands on one ``--work`` (``--stage``, one per
+core) never train the same stage twice: the second waits for the first and reads its result.
 """
 
 from __future__ import annotations

@@ -351,3 +351,20 @@ def test_a_render_of_an_older_preset_is_refused_not_reused(smoke_dataset, tmp_pa
     result = CliRunner().invoke(app, ["bench", "condo", "--preset", "smoke", "--work", str(tmp_path),
                                       "--stage", "train_only"])
     assert result.exit_code == 2 and "older 'smoke' preset" in result.output
+
+
+def test_stages_built_on_another_version_of_the_dataset_are_refused_not_reused(smoke_dataset, tmp_path):
+    import shutil
+
+    data, work = tmp_path / "smoke", tmp_path / "work"
+    shutil.copytree(smoke_dataset, data)
+    args = ["bench", "condo", "--data", str(data), "--teacher", "gt", "--max-iters", str(CAP),
+            "--batch-size", str(BATCH), "--work", str(work), "--stage", "labels", "--json"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    assert CliRunner().invoke(app, args).exit_code == 0  # the same dataset again: its stages are reused
+    manifest = json.loads((data / "condo.json").read_text())
+    manifest["scans"][0]["description"] += ", rendered again"  # as a changed preset renders it
+    (data / "condo.json").write_text(json.dumps(manifest))
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "another version" in again.output
