@@ -48,7 +48,8 @@ def label(bench, teacher: str, cache: Path) -> None:
 def quality(bench, teacher: str) -> dict:
     """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together, and
     per scan under ``scans`` (each condition's rates: the teacher's goals are per condition); the same
-    after the track check under ``track``."""
+    after the track check under ``track`` (rejecting off-track labels) and ``track_complete`` (the track
+    completing them, `completed_rows`)."""
     from server.teacher.accuracy import summarize_labels
 
     def rates(rows: list[dict]) -> dict:
@@ -58,7 +59,8 @@ def quality(bench, teacher: str) -> dict:
         return rates([r for rows in per_scan.values() for r in rows]) | {
             "scans": {scan: rates(rows) for scan, rows in per_scan.items()}}
 
-    return summary(bench.teacher_rows(teacher)) | {"track": summary(track_rows(bench, teacher))}
+    return summary(bench.teacher_rows(teacher)) | {"track": summary(track_rows(bench, teacher)),
+                                                  "track_complete": summary(completed_rows(bench, teacher))}
 
 
 def track_rows(bench, teacher: str) -> dict[str, list[dict]]:
@@ -70,3 +72,42 @@ def track_rows(bench, teacher: str) -> dict[str, list[dict]]:
     scene = {s.name: s.scene for s in bench.inference_scans()}
     return {name: judge_rows(rows, bench.dataset.scene_extent_m[scene[name]], FRAME_INTERVAL_S)
             for name, rows in bench.teacher_rows(teacher).items()}
+
+
+def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
+    """`Bench.teacher_rows` completed by the track (`server.teacher.track.complete`; each scan one client at
+    `FRAME_INTERVAL_S`): a corrected or filled row carries the track's pose, ``"track"`` (its kind) and its
+    error against ground truth, judged as `evaluate_teacher` judges a label; an off-track label without a
+    track pose becomes a rejection. Frames the frame gate found blank (``too_few_features``) are not filled."""
+    import numpy as np
+
+    from server.data.synth.trajectory import FRAME_INTERVAL_S
+    from server.teacher.accuracy import default_conf as wrong
+    from server.teacher.track import REASON, complete
+    from shared.geometry import Pose, position_error, rotation_error_deg
+
+    out = {}
+    for scan in bench.inference_scans():
+        rows = bench.teacher_rows(teacher)[scan.name]
+        truth = {f.index: f.pose for f in scan.frames}
+        extent = bench.dataset.scene_extent_m[scan.scene]
+        kinds, positions, quats = complete(
+            np.array([r["frame"] * FRAME_INTERVAL_S for r in rows]),
+            np.array([r.get("t", [np.nan] * 3) for r in rows], dtype=np.float64),
+            np.array([r.get("q", [1.0, 0.0, 0.0, 0.0]) for r in rows], dtype=np.float64),
+            np.array([r["accepted"] for r in rows]),
+            np.array([not r["accepted"] and r["reason"] != "too_few_features" for r in rows]), extent)
+        done = []
+        for r, kind, t, q in zip(rows, kinds, positions, quats, strict=True):
+            r = dict(r)
+            if kind is None and r["accepted"]:
+                r["accepted"], r["reason"] = False, REASON
+            elif kind in ("corrected", "filled"):
+                pose, gt = Pose(t, q), truth[r["frame"]]
+                r.update(accepted=True, reason=None, track=kind, t=pose.t.tolist(), q=pose.q.tolist(),
+                         error_m=float(position_error(pose, gt)), error_deg=float(rotation_error_deg(pose, gt)))
+                r["wrong"] = r["error_m"] > wrong["wrong_fraction_of_extent"] * extent or \
+                    r["error_deg"] > wrong["wrong_deg"]
+            done.append(r)
+        out[scan.name] = done
+    return out

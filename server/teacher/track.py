@@ -29,9 +29,49 @@ default_conf = {
                             # benchmark calls a label wrong beyond 0.005 × extent)
     "iterations": 5,        # reweighting passes of the robust fit
     "huber_k": 2.5,         # residuals beyond k robust sigmas are down-weighted
+    "max_gap_s": 3.0,       # `complete`: the on-track labels around a frame at most this far apart
 }
 
 REASON = "track_inconsistent"
+
+
+class _Path:
+    """The usable labels of one client, sorted by time, and the robust local fit through them."""
+
+    def __init__(self, times: np.ndarray, positions: np.ndarray, use: np.ndarray, extent_m: float, conf: dict):
+        self.t = np.asarray(times, dtype=np.float64)
+        self.p = np.asarray(positions, dtype=np.float64).reshape(len(self.t), 3)
+        self.usable = use & np.isfinite(self.t) & np.isfinite(self.p).all(axis=1)
+        self.index = np.flatnonzero(self.usable)[np.argsort(self.t[self.usable], kind="stable")]
+        self.ts = self.t[self.index]
+        self.conf = conf
+        self.floor = 0.1 * conf["max_residual"] * extent_m  # the robust scale never below a tenth of the threshold
+
+    def neighbours(self, at: float, skip: int | None = None) -> np.ndarray:
+        """Indices of the usable labels within ± window_s of ``at`` (by time), ``skip`` left out."""
+        lo = int(np.searchsorted(self.ts, at - self.conf["window_s"], side="left"))
+        hi = int(np.searchsorted(self.ts, at + self.conf["window_s"], side="right"))
+        near = self.index[lo:hi]
+        return near[near != skip] if skip is not None else near
+
+    def predict(self, at: float, skip: int | None = None) -> np.ndarray | None:
+        """The path's position at time ``at`` from the neighbours (None: too few, none on one side, or one at
+        the very same time)."""
+        near = self.neighbours(at, skip)
+        dt = self.t[near] - at
+        if len(near) < self.conf["min_neighbours"] or not ((dt < 0).any() and (dt > 0).any()) or (dt == 0).any():
+            return None
+        A = np.vander(dt, self.conf["degree"] + 1)  # highest power first: the constant term is the last column
+        y, w = self.p[near], np.ones(len(dt))
+        for _ in range(self.conf["iterations"]):
+            try:
+                coef, *_ = np.linalg.lstsq(A * w[:, None], y * w[:, None], rcond=None)
+            except np.linalg.LinAlgError:
+                return None
+            r = np.linalg.norm(A @ coef - y, axis=1)
+            sigma = max(1.4826 * float(np.median(r)), self.floor)
+            w = np.sqrt(np.minimum(1.0, self.conf["huber_k"] * sigma / np.maximum(r, 1e-12)))
+        return coef[-1]  # the fit at dt = 0
 
 
 def residuals(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None,
@@ -45,40 +85,59 @@ def residuals(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: d
     in the scene's frame; ``targets``: the indices to judge (default: all; the others only serve as
     neighbours)."""
     conf = {**default_conf, **(conf or {})}
-    t = np.asarray(times, dtype=np.float64)
-    p = np.asarray(positions, dtype=np.float64).reshape(len(t), 3)
-    out = np.full(len(t), np.nan)
-    usable = np.isfinite(t) & np.isfinite(p).all(axis=1)
-    index = np.flatnonzero(usable)[np.argsort(t[usable], kind="stable")]  # usable labels by time
-    ts = t[index]
-    floor = 0.1 * conf["max_residual"] * extent_m  # the robust scale never below a tenth of the threshold
-    for i in range(len(t)) if targets is None else np.asarray(targets, dtype=np.int64):
-        if not usable[i]:
-            continue
-        lo = int(np.searchsorted(ts, t[i] - conf["window_s"], side="left"))
-        hi = int(np.searchsorted(ts, t[i] + conf["window_s"], side="right"))
-        near = index[lo:hi]
-        near = near[near != i]
-        dt = t[near] - t[i]
-        if len(near) < conf["min_neighbours"] or not ((dt < 0).any() and (dt > 0).any()) or (dt == 0).any():
-            continue
-        out[i] = _fit_residual(dt, p[near], p[i], conf, floor)
+    path = _Path(times, positions, np.ones(len(times), bool), extent_m, conf)
+    out = np.full(len(path.t), np.nan)
+    for i in range(len(path.t)) if targets is None else np.asarray(targets, dtype=np.int64):
+        if path.usable[i]:
+            at = path.predict(path.t[i], skip=i)
+            if at is not None:
+                out[i] = float(np.linalg.norm(at - path.p[i]))
     return out
 
 
-def _fit_residual(dt: np.ndarray, y: np.ndarray, at: np.ndarray, conf: dict, floor: float) -> float:
-    """Distance of ``at`` from the robust polynomial fit of ``y`` (K, 3) over ``dt`` (K,), evaluated at 0."""
-    A = np.vander(dt, conf["degree"] + 1)  # highest power first: the constant term is the last column
-    w = np.ones(len(dt))
-    for _ in range(conf["iterations"]):
-        try:
-            coef, *_ = np.linalg.lstsq(A * w[:, None], y * w[:, None], rcond=None)
-        except np.linalg.LinAlgError:
-            return float("nan")
-        r = np.linalg.norm(A @ coef - y, axis=1)
-        sigma = max(1.4826 * float(np.median(r)), floor)
-        w = np.sqrt(np.minimum(1.0, conf["huber_k"] * sigma / np.maximum(r, 1e-12)))
-    return float(np.linalg.norm(coef[-1] - at))
+def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accepted: np.ndarray,
+             fillable: np.ndarray, extent_m: float, conf: dict | None = None) -> tuple[list, np.ndarray, np.ndarray]:
+    """The track completes one client's labels (docs/teacher.md, "Candidate E"): per frame its kind —
+    ``"kept"`` (an accepted label on track, or without a verdict), ``"corrected"`` (accepted, off track: it
+    takes the track's pose), ``"filled"`` (not accepted but ``fillable``: it takes the track's pose) or None
+    (no label) — and the (N, 3) positions and (N, 4) wxyz quaternions of the labels.
+
+    The track's pose at a frame: the position the on-track labels' robust fit predicts at its time, the
+    rotation interpolated between the nearest on-track labels before and after it (normalised linear
+    interpolation), which must be at most ``max_gap_s`` apart; none where either is missing.
+    ``positions``/``quats`` of rows not accepted are ignored (any values)."""
+    conf = {**default_conf, **(conf or {})}
+    t = np.asarray(times, dtype=np.float64)
+    accepted, fillable = np.asarray(accepted, bool), np.asarray(fillable, bool)
+    p_in = np.where(accepted[:, None], np.asarray(positions, dtype=np.float64).reshape(len(t), 3), np.nan)
+    q_in = np.asarray(quats, dtype=np.float64).reshape(len(t), 4)
+    r = np.full(len(t), np.nan)
+    acc = np.flatnonzero(accepted)
+    r[acc] = residuals(t[acc], p_in[acc], extent_m, conf)
+    on = accepted & ~(np.isfinite(r) & (r > conf["max_residual"] * extent_m))
+    path = _Path(t, p_in, on, extent_m, conf)
+    kinds: list[str | None] = [None] * len(t)
+    p_out, q_out = p_in.copy(), q_in.copy()
+    for i in range(len(t)):
+        if on[i]:
+            kinds[i] = "kept"
+            continue
+        if not (accepted[i] or fillable[i]) or not np.isfinite(t[i]):
+            continue
+        k = int(np.searchsorted(path.ts, t[i], side="left"))
+        if k == 0 or k == len(path.ts) or path.ts[k] == t[i] or path.ts[k] - path.ts[k - 1] > conf["max_gap_s"]:
+            continue
+        at = path.predict(t[i])
+        if at is None:
+            continue
+        before, after = path.index[k - 1], path.index[k]
+        q0, q1 = q_in[before], q_in[after]
+        q1 = q1 if np.dot(q0, q1) >= 0 else -q1
+        a = (t[i] - t[before]) / (t[after] - t[before])
+        q = (1 - a) * q0 + a * q1
+        kinds[i] = "corrected" if accepted[i] else "filled"
+        p_out[i], q_out[i] = at, q / np.linalg.norm(q)
+    return kinds, p_out, q_out
 
 
 def judge(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None) -> list[str | None]:

@@ -68,9 +68,9 @@ def test_label_quality_is_measured_against_ground_truth(bench_run):
 def test_label_quality_reports_the_track_check_beside_the_frame_gate(bench_run):
     labels = bench_run[0]["teacher_labels"]
     track = labels["track"]  # the same frames, judged again: the check can only reject
-    assert set(track["scans"]) == set(labels["scans"])
+    assert set(track["scans"]) == set(labels["scans"]) == set(labels["track_complete"]["scans"])
     for scan, frame_gate in labels["scans"].items():
-        assert track["scans"][scan]["n"] == frame_gate["n"]
+        assert track["scans"][scan]["n"] == labels["track_complete"]["scans"][scan]["n"] == frame_gate["n"]
         assert track["scans"][scan]["accepted_rate"] <= frame_gate["accepted_rate"]
 
 

@@ -93,3 +93,39 @@ def test_only_the_targets_are_judged_and_the_others_serve_as_neighbours():
     r = residuals(t, p, EXTENT, targets=np.array([12, 13]))
     assert r[12] > LIMIT and r[13] < LIMIT
     assert np.isnan(np.delete(r, [12, 13])).all()
+
+
+def _quats(n: int) -> np.ndarray:
+    """wxyz: a slow turn about z, 1 degree per frame."""
+    yaw = np.radians(np.arange(n) * 1.0)
+    return np.stack([np.cos(yaw / 2), np.zeros(n), np.zeros(n), np.sin(yaw / 2)], 1)
+
+
+def test_complete_fills_a_rejected_frame_and_corrects_an_off_track_label_from_the_path():
+    from server.teacher.track import complete
+
+    t, p = _walk()
+    truth, q = p.copy(), _quats(len(t))
+    accepted = np.ones(len(t), bool)
+    accepted[8] = False  # the frame gate found no pose
+    p[14] += [0.0, 0.6, 0.0]  # a confident near miss
+    kinds, p_out, q_out = complete(t, p, q, accepted, ~accepted, EXTENT)
+    assert kinds[8] == "filled" and kinds[14] == "corrected"
+    assert kinds.count("kept") == len(t) - 2 and np.array_equal(p_out[0], p[0])
+    for i in (8, 14):
+        assert np.linalg.norm(p_out[i] - truth[i]) < 0.06  # back on the path (labels are 2 cm noisy)
+        assert abs(np.dot(q_out[i], q[i])) > np.cos(np.radians(0.25) / 2)  # within a quarter degree
+
+
+def test_complete_leaves_a_frame_unlabelled_when_the_path_has_a_gap_around_it_or_it_is_blank():
+    from server.teacher.track import complete
+
+    t, p = _walk(40)
+    accepted = np.ones(len(t), bool)
+    accepted[10:18] = False  # 4.5 s between the on-track labels around these frames: over max_gap_s
+    accepted[30] = False
+    fillable = ~accepted
+    fillable[30] = False  # blank (too_few_features): no pose for it
+    kinds, _, _ = complete(t, p, _quats(len(t)), accepted, fillable, EXTENT)
+    assert kinds[10:18] == [None] * 8 and kinds[30] is None
+    assert kinds[9] == "kept" and kinds[18] == "kept"
