@@ -110,20 +110,25 @@ def held_ids(s: Session, scene: str, conf: dict | None = None, ids: list[int] | 
     return held
 
 
-def track_check(s: Session, scene: str, conf: dict, extent_m: float,
-                ids: list[int]) -> tuple[list[int], list[int]]:
+def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[int]) -> dict[str, list[int]]:
     """The track check (`server.teacher.track`) on the unused labels ``ids`` a round is about to freeze,
     inside the freezing transaction: each one with a client id and a capture time, unless held
     (`held_ids`), is compared with that client's other accepted labels around it (those earlier rounds
-    used included). Returns (rejected ids, held ids).
+    used included). Returns the ids ``rejected``, ``held``, ``corrected`` and ``filled``.
 
     A rejected label's image becomes ``rejected`` (its label row ``accepted`` false, reason
-    ``track_inconsistent``, the pose kept for inspection); a held one stays unused for a later round."""
+    ``track_inconsistent``, the pose kept for inspection); a held one stays unused for a later round. With
+    ``conf["complete"]`` the track completes the labels instead (`track.complete`): an off-track label
+    takes the track's pose (reason ``track_corrected``, the teacher's position kept in it), and an image
+    of the client that the frame gate rejected (not as blank, ``too_few_features``) within ``window_s`` of
+    a judged label takes the track's pose and joins the pool (``track_filled``); only an off-track label
+    without a track pose is rejected."""
     from server.teacher.track import REASON, default_conf, residuals
 
     conf = {**default_conf, **(conf or {})}
     held = held_ids(s, scene, conf, ids)
-    rejected: list[int] = []
+    out: dict[str, list[int]] = {"rejected": [], "held": sorted(held), "corrected": [], "filled": []}
+    limit = conf["max_residual"] * extent_m
     for client, mine in _tracked(s, scene, ids).items():
         judged = [im for im in mine if im.id not in held]
         if not judged:
@@ -131,19 +136,63 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float,
         rows = s.execute(select(Image, Label).join(Label, Label.image_id == Image.id).where(
             Image.scene == scene, Image.client_id == client, Image.status.in_((LABELLED, EVICTED)),
             Label.accepted.is_(True))).all()
-        track = [(im.id, capture_time(im), label) for im, label in rows if capture_time(im) is not None]
-        position = {image_id: k for k, (image_id, _, _) in enumerate(track)}
-        res = residuals(np.array([t for _, t, _ in track]),
-                        np.array([label.t if label.t is not None else [np.nan] * 3 for _, _, label in track],
-                                 dtype=np.float64),
-                        extent_m, conf, targets=np.array([position[im.id] for im in judged]))
+        track = [(im, capture_time(im), label) for im, label in rows if capture_time(im) is not None]
+        if conf["complete"]:
+            _complete(s, scene, client, judged, track, held, conf, extent_m, out)
+            continue
+        position = {im.id: k for k, (im, _, _) in enumerate(track)}
+        res = residuals(np.array([t for _, t, _ in track]), _positions(track), extent_m, conf,
+                        targets=np.array([position[im.id] for im in judged]))
         for im in judged:
             r, label = res[position[im.id]], track[position[im.id]][2]
-            if np.isfinite(r) and r > conf["max_residual"] * extent_m:
+            if np.isfinite(r) and r > limit:
                 im.status, label.accepted = REJECTED, False
                 label.reason = f"{REASON}: {r:.3f} m from its neighbours' path"
-                rejected.append(im.id)
-    return sorted(rejected), sorted(held)
+                out["rejected"].append(im.id)
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def _positions(track: list) -> np.ndarray:
+    return np.array([label.t if label.t is not None else [np.nan] * 3 for _, _, label in track], dtype=np.float64)
+
+
+def _complete(s: Session, scene: str, client: str, judged: list[Image], track: list, held: set[int], conf: dict,
+              extent_m: float, out: dict[str, list[int]]) -> None:
+    """`track_check` with ``complete``: one client's judged labels corrected or rejected, its frame-gate
+    rejections near them filled (into ``out``)."""
+    from server.teacher.track import REASON, complete
+
+    times = np.array([capture_time(im) for im in judged])
+    gaps = [(im, capture_time(im), label) for im, label in s.execute(
+        select(Image, Label).join(Label, Label.image_id == Image.id).where(
+            Image.scene == scene, Image.client_id == client, Image.status == REJECTED,
+            Label.accepted.is_(False))).all()
+        if capture_time(im) is not None and im.id not in held
+        and not (label.reason or "").startswith(("too_few_features", REASON))
+        and np.any(np.abs(times - capture_time(im)) <= conf["window_s"])]
+    frames = track + gaps
+    kinds, positions, quats = complete(
+        np.array([t for _, t, _ in frames]), np.concatenate([_positions(track), np.full((len(gaps), 3), np.nan)]),
+        np.array([label.q if label.q is not None else [1.0, 0.0, 0.0, 0.0] for _, _, label in frames], float),
+        np.array([k < len(track) for k in range(len(frames))]),
+        np.array([k >= len(track) for k in range(len(frames))]), extent_m, conf)
+    judged_ids = {im.id for im in judged}
+    for (im, _, label), kind, p, q in zip(frames, kinds, positions, quats, strict=True):
+        if kind == "filled":
+            label.reason = f"track_filled: the teacher's {(label.reason or 'rejection').split(':', 1)[0]}"
+            im.status, label.accepted = LABELLED, True
+            label.t, label.q = [float(x) for x in p], [float(x) for x in q]
+            out["filled"].append(im.id)
+        elif im.id not in judged_ids or kind == "kept":
+            continue  # labels of earlier rounds are frozen; a kept label stays as it is
+        elif kind == "corrected":
+            label.reason = f"track_corrected: the teacher's position {[round(x, 3) for x in label.t]}"
+            label.t, label.q = [float(x) for x in p], [float(x) for x in q]
+            out["corrected"].append(im.id)
+        else:
+            im.status, label.accepted = REJECTED, False
+            label.reason = f"{REASON}: off its neighbours' path, and no track pose"
+            out["rejected"].append(im.id)
 
 
 def buffer_stats(s: Session, scene: Scene, capacity: Capacity) -> dict[str, Any]:

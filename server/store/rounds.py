@@ -58,11 +58,11 @@ def freeze(s: Session, job: Job, base_version: int, capacity: Capacity,
     lock_scene(s, job.scene)
     new_ids = pool.unused_ids(s, job.scene)  # read once: on PostgreSQL a label may land meanwhile
     if track is not None and new_ids:
-        rejected, held = pool.track_check(s, job.scene, *track, new_ids)
-        out = set(rejected) | set(held)
-        new_ids = [i for i in new_ids if i not in out]
+        done = pool.track_check(s, job.scene, *track, new_ids)
+        out = set(done["rejected"]) | set(done["held"])
+        new_ids = sorted({i for i in new_ids if i not in out} | set(done["filled"]))
         db_job = s.get(Job, job.id)  # what the check did, on the job (the dashboard's job list shows params)
-        db_job.params = {**(db_job.params or {}), "track_rejected": len(rejected), "track_held": len(held)}
+        db_job.params = {**(db_job.params or {}), **{f"track_{k}": len(v) for k, v in done.items()}}
     if not new_ids:
         return None
     row = Round(scene=job.scene, trigger=(job.params or {}).get("trigger", "auto"), base_version=base_version,

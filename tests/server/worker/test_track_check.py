@@ -170,3 +170,34 @@ def test_held_labels_do_not_count_towards_an_automatic_round(data_dir, smoke_dat
     assert worker.queue_rounds() == 0  # a round now would freeze none of them
     _label(db, ids, frames, skip=tuple(k for k in range(len(frames)) if k != 7))
     assert worker.queue_rounds() == 1
+
+
+def _reject(db: Database, image_id: int, reason: str) -> None:
+    """What the teacher writes for a frame its frame gate refused."""
+    with db.write() as s:
+        s.merge(Label(image_id=image_id, accepted=False, reason=reason))
+        s.get(Image, image_id).status = REJECTED
+        for job in s.scalars(select(Job).where(Job.kind == LABEL_JOB, Job.image_id == image_id)):
+            job.state = DONE
+
+
+def test_with_complete_the_track_corrects_a_near_miss_and_fills_a_frame_the_gate_refused(data_dir, smoke_dataset):
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames, skip=(3, 9))
+    _reject(db, ids[3], "too_few_inliers: 12")  # the path knows where the camera was
+    _reject(db, ids[9], "too_few_features: 4")  # a blank image gets no pose
+    with db.write() as s:
+        job = Job(kind="round", scene="smoke")
+        s.add(job)
+        s.flush()
+        row = rounds.freeze(s, job, base_version=1, capacity=None, track=({"complete": True}, extent))
+        frozen, params = list(row.image_ids), dict(s.get(Job, job.id).params)
+    assert frozen == [i for k, i in enumerate(ids) if k != 9]  # the near miss stays, corrected; 3 joins
+    assert (params["track_corrected"], params["track_filled"], params["track_rejected"]) == (1, 1, 0)
+    with db.session() as s:
+        for k, reason in ((WRONG, "track_corrected"), (3, "track_filled")):
+            label = s.get(Label, ids[k])
+            assert label.accepted and label.reason.startswith(reason)
+            assert np.linalg.norm(np.array(label.t) - frames[k].pose.t) < 0.1  # back on the path
+        assert s.get(Image, ids[3]).status == LABELLED and s.get(Image, ids[9]).status == REJECTED
