@@ -89,10 +89,7 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
         "budget_b": train_only["budget_b"],
         "teacher_accepted": {s: len(v) for s, v in labels.items()},
         "teacher_labels": labels_.quality(bench, teacher),
-        "rounds": [{k: r.get(k, 0) for k in ("round", "scan", "iterations", "num_new", "num_labels")} |
-                   errors_of(r["evaluation"]) |
-                   {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
-                   for r in condo["rounds"]],
+        "rounds": round_rows(condo),
     }
     if retrain_teacher:
         run = bench.retrain_teacher(teacher)
@@ -125,9 +122,19 @@ def measure(bench: Bench, teacher: str, retrain_teacher: bool, train_iterated: b
     return result
 
 
+def round_rows(condo: dict) -> list[dict]:
+    """Each round of `Bench.condo`'s run (round 0: Train-only): its step, iterations, N, labels, and the
+    held-out errors after it, pooled and per scan."""
+    return [{k: r.get(k, 0) for k in ("round", "scan", "iterations", "num_new", "num_labels")} |
+            errors_of(r["evaluation"]) |
+            {"scans": {s: {k: e[k] for k in KEYS} for s, e in r["evaluation"]["scans"].items()}}
+            for r in condo["rounds"]]
+
+
 def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
     """Build one stage of the main table (`STAGES`), with what it needs, from the cache where it can; the
-    stage's checkpoint and iterations (the labels' quality for ``labels``)."""
+    stage's checkpoint and iterations (the labels' quality for ``labels``; and each round's errors for
+    ``condo``)."""
     from shared.checkpoint import read_manifest
 
     out: dict[str, Any] = {"seed": bench.seed, "stage": stage}
@@ -137,7 +144,8 @@ def stage_only(bench: Bench, stage: str, teacher: str) -> dict[str, Any]:
         out["teacher_labels"] = labels_.quality(bench, teacher)
         return out
     elif stage == "condo":
-        path = bench.condo(teacher)["final"]
+        condo = bench.condo(teacher)
+        path, out["rounds"] = condo["final"], round_rows(condo)
     elif stage == "retrain_gt":
         path = bench.retrain_gt()
     else:

@@ -368,3 +368,11 @@ def test_stages_built_on_another_version_of_the_dataset_are_refused_not_reused(s
     (data / "condo.json").write_text(json.dumps(manifest))
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "another version" in again.output
+
+
+def test_the_condo_stage_alone_reports_each_rounds_errors_as_the_full_table_does(bench_run):
+    result, work, args, _ = bench_run
+    stage_args = [a for a in args if a not in ("--sweep", "replay", "--retrain-teacher")] + ["--stage", "condo"]
+    out = CliRunner().invoke(app, stage_args)  # every round from the cache
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout)["rounds"] == result["rounds"]
