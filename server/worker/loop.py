@@ -44,11 +44,14 @@ class SceneContext:
         self.split = split(self.dataset, self.data_scene, scene.split_seed)  # the seed the scene was set up with
         self.train_frames, self.validation = self.split.train, self.split.validation
         self.round_conf = (scene.conf or {}).get("round_conf", {})
-        # the track check's conf (`server.teacher.track`; None: off) and the scale its threshold is of
-        self.track = (scene.conf or {}).get("track")
-        self.extent_m = self.dataset.scene_extent_m[self.data_scene]
+        self.track = (scene.conf or {}).get("track")  # the track check's conf (`server.teacher.track`; None: off)
         self._scene = scene
         self._teacher = None
+
+    @property
+    def extent_m(self) -> float:
+        """The scene's extent, the scale of the track check's threshold (read only where the check runs)."""
+        return self.dataset.scene_extent_m[self.data_scene]
 
     @property
     def teacher(self):
