@@ -24,6 +24,7 @@ from server.teacher.track import REASON
 
 START = dt.datetime(2026, 12, 22, 9, 0, tzinfo=dt.UTC)
 WRONG = 6  # the frame whose label is 0.5 m off
+REJECT_ONLY = {"complete": False}  # the check as candidate D: off-track labels rejected, none corrected
 
 
 def _upload(settings: Settings, frames, client: str | None) -> list[int]:
@@ -59,7 +60,7 @@ def _freeze(db: Database, extent_m: float):
         job = Job(kind="round", scene="smoke")
         s.add(job)
         s.flush()
-        row = rounds.freeze(s, job, base_version=1, capacity=None, track=({}, extent_m))
+        row = rounds.freeze(s, job, base_version=1, capacity=None, track=(REJECT_ONLY, extent_m))
         job = s.get(Job, job.id)
         job.state = DONE  # as if trained: the scene may open its next round
         return (list(row.image_ids) if row else []), dict(job.params or {})
@@ -108,7 +109,7 @@ def test_uploads_without_a_client_or_a_capture_time_are_not_judged(data_dir, smo
     assert params["track_rejected"] == 0
 
 
-@pytest.mark.parametrize("track", [{}, None])
+@pytest.mark.parametrize("track", [REJECT_ONLY, None])
 def test_the_worker_runs_the_check_only_for_a_scene_set_up_with_it(data_dir, smoke_dataset, track):
     from server.bootstrap import register_scene
     from server.store import jobs
