@@ -111,3 +111,11 @@ def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
             done.append(r)
         out[scan.name] = done
     return out
+
+
+def checked_rows(bench, teacher: str) -> dict[str, list[dict]]:
+    """The labels `condo bench condo --track` learns from: what the track check does by default
+    (`server.teacher.track.default_conf["complete"]`: completed, else only rejected)."""
+    from server.teacher.track import default_conf
+
+    return completed_rows(bench, teacher) if default_conf["complete"] else track_rows(bench, teacher)

@@ -165,7 +165,7 @@ class Bench:
         from server.training.samples import Sample
         from shared.geometry import Pose
 
-        raw = labels_.track_rows(self, teacher) if self.track else self.teacher_rows(teacher)
+        raw = labels_.checked_rows(self, teacher) if self.track else self.teacher_rows(teacher)
         out = {}
         for scan in self.inference_scans():
             frames = {f.index: f for f in scan.frames}

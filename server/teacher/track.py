@@ -29,7 +29,7 @@ default_conf = {
                             # benchmark calls a label wrong beyond 0.005 × extent)
     "iterations": 5,        # reweighting passes of the robust fit
     "huber_k": 2.5,         # residuals beyond k robust sigmas are down-weighted
-    "complete": False,      # the service: the track completes labels (`complete`) instead of rejecting
+    "complete": True,       # the track completes labels (`complete`, candidate E′) instead of only rejecting
     "max_gap_s": 3.0,       # `complete`: the on-track labels around a frame at most this far apart
 }
 

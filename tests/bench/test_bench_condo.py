@@ -74,22 +74,32 @@ def test_label_quality_reports_the_track_check_beside_the_frame_gate(bench_run):
         assert track["scans"][scan]["accepted_rate"] <= frame_gate["accepted_rate"]
 
 
-def test_with_track_the_rounds_learn_only_from_the_labels_the_track_check_keeps(smoke_dataset, tmp_path):
+def test_with_track_the_rounds_learn_from_the_labels_the_track_completes(smoke_dataset, tmp_path):
+    import numpy as np
+
     from bench.condo import Bench
-    from bench.condo_labels import track_rows
+    from bench.condo_labels import completed_rows
 
     def bench(track: bool) -> Bench:
         return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": CAP, "backbone": "small"}, quiet=True,
                      track=track)
 
+    cache = tmp_path / "labels-gt.json"
+    bench(False).teacher_rows("gt")  # ground-truth labels, cached; then a near miss and a refused frame
+    rows = json.loads(cache.read_text())
+    scan = sorted(rows)[0]
+    near_miss, refused = rows[scan][20], rows[scan][30]
+    near_miss["t"] = (np.array(near_miss["t"]) + [0.0, 0.5, 0.0]).tolist()
+    refused.update(accepted=False, reason="too_few_inliers: 9")
+    cache.write_text(json.dumps(rows))
     plain, tracked = bench(False), bench(True)
-    # ground truth + ~0.5 m of noise: many labels sit off the path their neighbours trace
-    every = {s: len(v) for s, v in plain.teacher_labels("noisy-gt").items()}
-    kept = {s: len(v) for s, v in tracked.teacher_labels("noisy-gt").items()}
-    assert all(0 < kept[s] < every[s] for s in every)
-    dropped = [r for rows in track_rows(tracked, "noisy-gt").values() for r in rows if not r["accepted"]]
-    assert {r["reason"] for r in dropped} == {"track_inconsistent"}  # noisy-gt itself rejects nothing
-    assert (plain.label_key("noisy-gt"), tracked.label_key("noisy-gt")) == ("noisy-gt", "noisy-gt-track")
+    done = {r["frame"]: r for r in completed_rows(tracked, "gt")[scan]}
+    assert done[near_miss["frame"]]["track"] == "corrected" and done[refused["frame"]]["track"] == "filled"
+    assert not done[near_miss["frame"]]["wrong"] and not done[refused["frame"]]["wrong"]  # back on the path
+    learnt = [s.pose.t.tolist() for s in tracked.teacher_labels("gt")[scan]]
+    assert learnt == [r["t"] for r in done.values() if r["accepted"]]  # what --track's rounds learn from
+    assert len(learnt) == len(plain.teacher_labels("gt")[scan]) + 1  # the refused frame joins them
+    assert (plain.label_key("gt"), tracked.label_key("gt")) == ("gt", "gt-track")
 
 
 def test_replay_sweep_reports_every_fraction_and_the_full_buffer_is_the_main_run(bench_run):
