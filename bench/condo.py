@@ -160,7 +160,9 @@ def claim_stages(stages: Path, data_dir: Path) -> None:
     them records the sha256 of its ``condo.json`` in ``stages/dataset.sha256``; a later command whose dataset
     differs (a preset rendered again after it changed, or another dataset under the same name) is refused
     with exit 2 rather than served stages built on the other one. Caches from before this record adopt the
-    dataset they are used with next. A dataset without ``condo.json`` is not checked."""
+    dataset they are used with next. A dataset without ``condo.json`` is not checked, and the check sees what
+    ``condo.json`` records (scans, conditions, trajectories), not the images: a renderer change that leaves
+    it as it was is not caught."""
     import hashlib
 
     from shared.durable import atomic_write, built
@@ -223,8 +225,8 @@ def command(
     train_iterated: bool = typer.Option(False, "--train-iterated",
                                         help="train the iterated Re-trains (one after every step) instead of "
                                              "counting their iterations by the budget rule"),
-    track: bool = typer.Option(False, "--track", help="rounds learn only from the labels that pass the track "
-                                                     "check (each scan one client at 2 Hz; docs/teacher.md)"),
+    track: bool = typer.Option(False, "--track", help="rounds learn from the labels the track check completes "
+                                                     "(each scan one client at 2 Hz; docs/teacher.md)"),
     seeds: str = typer.Option(None, "--seeds", help="several seeds, comma-separated (e.g. 0,1): the main "
                                                     "table per seed, then mean and spread; overrides --seed"),
     stage: str = typer.Option(None, "--stage", help="build only this stage of the main table (and what it "

@@ -109,8 +109,12 @@ class Bench:
 
     def label_key(self, teacher: str) -> str:
         """The cache name of what learns from a teacher's labels (rounds, Re-train on them): `teacher_key`,
-        + ``-track`` when they pass the track check first. The labels' own cache is the same either way."""
-        return self.teacher_key(teacher) + ("-track" if self.track else "")
+        + ``-track`` when the track completes them first (``-track-reject`` when the check only rejects,
+        `server.teacher.track.default_conf`). The labels' own cache is the same either way."""
+        from server.teacher.track import default_conf
+
+        return self.teacher_key(teacher) + ("" if not self.track else
+                                            "-track" if default_conf["complete"] else "-track-reject")
 
     def map_path(self, scene: str) -> Path:
         return self.work / f"map-{scene}{self.features_suffix}.npz"

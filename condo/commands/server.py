@@ -155,9 +155,10 @@ def scene_init(scene: str = typer.Argument(..., help="scene name (the URL path s
                                             "queries: xfeat+sift (the default: labels night and heavy snow) | sift "
                                             "(half the CPU per label, fails at night) | xfeat; docs/teacher.md"),
                seed: int = typer.Option(0, help="seed of training and of the held-out split"),
-               track: bool = typer.Option(False, "--track", help="rounds reject a label that disagrees with the "
-                                          "same client's neighbouring labels in time (uploads with client_id and "
-                                          "captured_at; docs/teacher.md, 'the track check')"),
+               track: bool = typer.Option(False, "--track", help="rounds check each label against the same "
+                                          "client's neighbouring labels in time (uploads with client_id and "
+                                          "captured_at): off-track labels corrected, refused frames between good "
+                                          "ones filled, the rest rejected; docs/teacher.md, 'the track check'"),
                as_json: bool = typer.Option(False, "--json", help="print the published version as JSON")) -> None:
     """Build the scene's teacher map and Train-only model, and publish it as version 1.
 

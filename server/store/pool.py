@@ -101,13 +101,26 @@ def held_ids(s: Session, scene: str, conf: dict | None = None, ids: list[int] | 
     window = {**default_conf, **(conf or {})}["window_s"]
     held: set[int] = set()
     for client, mine in _tracked(s, scene, ids).items():
-        waiting = np.array([t for t in map(capture_time, s.scalars(
-            select(Image).join(Job, Job.image_id == Image.id).where(
-                Image.scene == scene, Image.client_id == client, Image.status == PENDING,
-                Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))) if t is not None])
+        waiting = _waiting(s, scene, client)
         if len(waiting):
             held.update(im.id for im in mine if np.any(np.abs(waiting - capture_time(im)) <= window))
     return held
+
+
+def _waiting(s: Session, scene: str, client: str) -> np.ndarray:
+    """Capture times of the client's uploads still with the teacher (an open label job)."""
+    return np.array([t for t in map(capture_time, s.scalars(
+        select(Image).join(Job, Job.image_id == Image.id).where(
+            Image.scene == scene, Image.client_id == client, Image.status == PENDING,
+            Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))) if t is not None], dtype=np.float64)
+
+
+def _near(times: np.ndarray, around: np.ndarray, reach: float) -> np.ndarray:
+    """Which of ``times`` lie within ``reach`` of one of ``around`` (sorted)."""
+    k = np.clip(np.searchsorted(around, times), 1, len(around)) if len(around) else None
+    if k is None:
+        return np.zeros(len(times), bool)
+    return np.minimum(np.abs(times - around[k - 1]), np.abs(around[np.minimum(k, len(around) - 1)] - times)) <= reach
 
 
 def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[int]) -> dict[str, list[int]]:
@@ -138,7 +151,7 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[i
             Label.accepted.is_(True))).all()
         track = [(im, capture_time(im), label) for im, label in rows if capture_time(im) is not None]
         if conf["complete"]:
-            _complete(s, scene, client, judged, track, held, conf, extent_m, out)
+            _complete(s, scene, client, judged, track, conf, extent_m, out)
             continue
         position = {im.id: k for k, (im, _, _) in enumerate(track)}
         res = residuals(np.array([t for _, t, _ in track]), _positions(track), extent_m, conf,
@@ -156,20 +169,29 @@ def _positions(track: list) -> np.ndarray:
     return np.array([label.t if label.t is not None else [np.nan] * 3 for _, _, label in track], dtype=np.float64)
 
 
-def _complete(s: Session, scene: str, client: str, judged: list[Image], track: list, held: set[int], conf: dict,
+def _complete(s: Session, scene: str, client: str, judged: list[Image], track: list, conf: dict,
               extent_m: float, out: dict[str, list[int]]) -> None:
     """`track_check` with ``complete``: one client's judged labels corrected or rejected, its frame-gate
     rejections near them filled (into ``out``)."""
     from server.teacher.track import REASON, complete
 
-    times = np.array([capture_time(im) for im in judged])
-    gaps = [(im, capture_time(im), label) for im, label in s.execute(
-        select(Image, Label).join(Label, Label.image_id == Image.id).where(
-            Image.scene == scene, Image.client_id == client, Image.status == REJECTED,
-            Label.accepted.is_(False))).all()
-        if capture_time(im) is not None and im.id not in held
-        and not (label.reason or "").startswith(("too_few_features", REASON))
-        and np.any(np.abs(times - capture_time(im)) <= conf["window_s"])]
+    times = np.sort(np.array([capture_time(im) for im in judged]))
+    waiting = np.sort(_waiting(s, scene, client))
+    gaps = [(im, t, label) for im, t, label in (
+        (im, capture_time(im), label) for im, label in s.execute(
+            select(Image, Label).join(Label, Label.image_id == Image.id).where(
+                Image.scene == scene, Image.client_id == client, Image.status == REJECTED,
+                Label.accepted.is_(False))).all())
+        if t is not None and not (label.reason or "").startswith(("too_few_features", REASON))]
+    # the refused frames next to a judged label and no upload still with the teacher (which could change
+    # their track pose: they wait, as held labels do)
+    gaps = [g for g, near, busy in zip(gaps, _near(np.array([t for _, t, _ in gaps]), times, conf["window_s"]),
+                                       _near(np.array([t for _, t, _ in gaps]), waiting, conf["window_s"]),
+                                       strict=True) if near and not busy]
+    # only the labels that can bear on them: the whole history would be judged again at every freeze
+    reach = 2 * conf["window_s"] + conf["max_gap_s"]
+    track = [f for f, keep in zip(track, _near(np.array([t for _, t, _ in track]), times, reach), strict=True)
+             if keep]
     frames = track + gaps
     kinds, positions, quats = complete(
         np.array([t for _, t, _ in frames]), np.concatenate([_positions(track), np.full((len(gaps), 3), np.nan)]),

@@ -62,6 +62,8 @@ class _Path:
         dt = self.t[near] - at
         if len(near) < self.conf["min_neighbours"] or not ((dt < 0).any() and (dt > 0).any()) or (dt == 0).any():
             return None
+        if len(np.unique(dt)) < len(dt):  # two labels at one time: a clock too coarse to order the frames
+            return None
         A = np.vander(dt, self.conf["degree"] + 1)  # highest power first: the constant term is the last column
         y, w = self.p[near], np.ones(len(dt))
         for _ in range(self.conf["iterations"]):
@@ -78,9 +80,9 @@ class _Path:
 def residuals(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None,
               targets: np.ndarray | None = None) -> np.ndarray:
     """(N,) distance (m) of each label from the path its neighbours predict at its time; NaN where the
-    label has no verdict: too few neighbours, none on one side, a neighbour at the very same time (a clock
-    that ticks in whole seconds cannot order a 2 Hz client's frames), or a non-finite position (which is
-    no neighbour either).
+    label has no verdict: too few neighbours, none on one side, two labels at the very same time in its
+    window (a clock that ticks in whole seconds cannot order a 2 Hz client's frames), or a non-finite
+    position (which is no neighbour either).
 
     ``times`` (N,) seconds of one client's accepted labels (any order), ``positions`` (N, 3) camera centres
     in the scene's frame; ``targets``: the indices to judge (default: all; the others only serve as
@@ -127,6 +129,8 @@ def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accept
             continue
         k = int(np.searchsorted(path.ts, t[i], side="left"))
         if k == 0 or k == len(path.ts) or path.ts[k] == t[i] or path.ts[k] - path.ts[k - 1] > conf["max_gap_s"]:
+            continue
+        if np.count_nonzero(t == t[i]) > 1:  # another frame at its time: which one is where is unknown
             continue
         at = path.predict(t[i])
         if at is None:

@@ -129,3 +129,28 @@ def test_complete_leaves_a_frame_unlabelled_when_the_path_has_a_gap_around_it_or
     kinds, _, _ = complete(t, p, _quats(len(t)), accepted, fillable, EXTENT)
     assert kinds[10:18] == [None] * 8 and kinds[30] is None
     assert kinds[9] == "kept" and kinds[18] == "kept"
+
+
+def test_complete_fills_and_corrects_nothing_when_the_clock_ticks_in_whole_seconds():
+    from server.teacher.track import complete
+
+    t, p = _walk()
+    accepted = np.ones(len(t), bool)
+    accepted[8] = False
+    p[14] += [0.0, 0.6, 0.0]
+    kinds, p_out, _ = complete(np.floor(t), p, _quats(len(t)), accepted, ~accepted, EXTENT)
+    assert kinds[8] is None  # not filled: its time is shared, so where it was is unknown
+    assert "corrected" not in kinds and "filled" not in kinds and np.array_equal(p_out[14], p[14])
+
+
+def test_complete_interpolates_rotations_given_with_either_sign():
+    from server.teacher.track import complete
+
+    t, p = _walk()
+    q = _quats(len(t))
+    q[::2] *= -1  # the same rotations, every other one written as -q
+    accepted = np.ones(len(t), bool)
+    accepted[9] = False
+    kinds, _, q_out = complete(t, p, q, accepted, ~accepted, EXTENT)
+    assert kinds[9] == "filled"
+    assert abs(np.dot(q_out[9], _quats(len(t))[9])) > np.cos(np.radians(0.25) / 2)

@@ -27,11 +27,12 @@ WRONG = 6  # the frame whose label is 0.5 m off
 REJECT_ONLY = {"complete": False}  # the check as candidate D: off-track labels rejected, none corrected
 
 
-def _upload(settings: Settings, frames, client: str | None) -> list[int]:
-    """Each frame's bytes, as one client capturing a frame every 0.5 s (None: no metadata); image ids."""
+def _upload(settings: Settings, frames, client: str | None, first: int = 0) -> list[int]:
+    """Each frame's bytes, as one client capturing a frame every 0.5 s from frame ``first`` on (None: no
+    metadata); image ids."""
     ids = []
     with TestClient(create_app(settings)) as http:
-        for k, f in enumerate(frames):
+        for k, f in enumerate(frames, start=first):
             meta = {} if client is None else {
                 "client_id": client, "captured_at": (START + dt.timedelta(seconds=0.5 * k)).isoformat()}
             r = http.post("/v1/scenes/smoke/images", content=f.image_path.read_bytes(),
@@ -42,13 +43,15 @@ def _upload(settings: Settings, frames, client: str | None) -> list[int]:
     return ids
 
 
-def _label(db: Database, ids: list[int], frames, skip: tuple[int, ...] = ()) -> None:
-    """What the teacher would write: the ground-truth pose, frame WRONG's moved 0.5 m sideways."""
+def _label(db: Database, ids: list[int], frames, skip: tuple[int, ...] = (), first: int = 0,
+           wrong: tuple[int, ...] = (WRONG,)) -> None:
+    """What the teacher would write: the ground-truth pose, the ``wrong`` frames' moved 0.5 m sideways
+    (frames numbered from ``first``)."""
     with db.write() as s:
-        for k, (image_id, f) in enumerate(zip(ids, frames, strict=True)):
+        for k, (image_id, f) in enumerate(zip(ids, frames, strict=True), start=first):
             if k in skip:
                 continue
-            t = f.pose.t + (np.array([0.0, 0.5, 0.0]) if k == WRONG else 0.0)
+            t = f.pose.t + (np.array([0.0, 0.5, 0.0]) if k in wrong else 0.0)
             s.add(Label(image_id=image_id, accepted=True, t=t.tolist(), q=f.pose.q.tolist()))
             s.get(Image, image_id).status = LABELLED
             for job in s.scalars(select(Job).where(Job.kind == LABEL_JOB, Job.image_id == image_id)):
@@ -202,3 +205,49 @@ def test_with_complete_the_track_corrects_a_near_miss_and_fills_a_frame_the_gate
             assert label.accepted and label.reason.startswith(reason)
             assert np.linalg.norm(np.array(label.t) - frames[k].pose.t) < 0.1  # back on the path
         assert s.get(Image, ids[3]).status == LABELLED and s.get(Image, ids[9]).status == REJECTED
+
+
+def _freeze_with(db: Database, conf: dict, extent: float):
+    with db.write() as s:
+        job = Job(kind="round", scene="smoke")
+        s.add(job)
+        s.flush()
+        row = rounds.freeze(s, job, base_version=1, capacity=None, track=(conf, extent))
+        job = s.get(Job, job.id)
+        job.state = DONE
+        return (list(row.image_ids), row.id) if row else ([], None), dict(job.params or {})
+
+
+def test_with_complete_a_label_an_earlier_round_used_is_never_changed(data_dir, smoke_dataset):
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    first = _upload(settings, frames[:7], "phone-1")
+    _label(db, first, frames[:7], wrong=())
+    (frozen, round_1), _ = _freeze_with(db, {}, extent)
+    assert frozen == first
+    with db.write() as s:  # as if round 1 had learnt a near miss at frame 3
+        s.get(Label, first[3]).t = (frames[3].pose.t + [0.0, 0.5, 0.0]).tolist()
+    before = list(np.array(frames[3].pose.t) + [0.0, 0.5, 0.0])
+    later = _upload(settings, frames[7:], "phone-1", first=7)
+    _label(db, later, frames[7:], first=7, wrong=(9,))
+    (frozen, _), params = _freeze_with(db, {}, extent)
+    assert frozen == later and params["track_corrected"] >= 1
+    with db.session() as s:
+        assert np.allclose(s.get(Label, first[3]).t, before) and s.get(Image, first[3]).round_id == round_1
+        label = s.get(Label, later[2])  # frame 9, put back on the path (which frame 3 is not on)
+        assert label.reason.startswith("track_corrected") and np.linalg.norm(np.array(label.t) - frames[9].pose.t) < 0.1
+
+
+def test_with_complete_a_refused_frame_waits_while_a_neighbour_is_still_with_the_teacher(data_dir, smoke_dataset):
+    settings, db, frames, extent = _setting(data_dir, smoke_dataset)
+    ids = _upload(settings, frames, "phone-1")
+    _label(db, ids, frames, skip=(3, 10), wrong=())
+    _reject(db, ids[3], "too_few_inliers: 12")  # frame 10 is still queued, 3.5 s after frame 3
+    (frozen, _), params = _freeze_with(db, {}, extent)
+    assert ids[3] not in frozen and params["track_filled"] == 0  # held labels around 10; 3 waits with them
+    _label(db, ids, frames, skip=tuple(k for k in range(len(frames)) if k != 10), wrong=())
+    (frozen, _), params = _freeze_with(db, {}, extent)
+    assert ids[3] in frozen and params["track_filled"] == 1
+    with db.session() as s:
+        label = s.get(Label, ids[3])
+        assert np.linalg.norm(np.array(label.t) - frames[3].pose.t) < 0.1
+        assert abs(np.dot(label.q, frames[3].pose.q)) > np.cos(np.radians(1.0) / 2)  # within a degree
