@@ -19,7 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.db import lock_scene
-from server.store import jobs, pool
+from server.store import jobs, pool, tracks
 from server.store.pool import Capacity
 from server.store.tables import ROUND_JOB, Image, Job, Round, RoundState, Scene, utcnow
 
@@ -52,13 +52,13 @@ def freeze(s: Session, job: Job, base_version: int, capacity: Capacity,
     None when there is nothing new (the caller finishes the job as skipped).
 
     ``track`` (the scene's track-check conf and its extent in metres; None: off): first the unused labels
-    go through `pool.track_check`, whose rejections leave the pool and whose held labels wait for a later
+    go through `tracks.track_check`, whose rejections leave the pool and whose held labels wait for a later
     round. Under the scene's row lock (the caller holds the job's): two round jobs of one scene never freeze
     the same images, and the reservoir's counter on the scene row is updated by one transaction at a time."""
     lock_scene(s, job.scene)
     new_ids = pool.unused_ids(s, job.scene)  # read once: on PostgreSQL a label may land meanwhile
     if track is not None and new_ids:
-        done = pool.track_check(s, job.scene, *track, new_ids)
+        done = tracks.track_check(s, job.scene, *track, new_ids)
         out = set(done["rejected"]) | set(done["held"])
         new_ids = sorted({i for i in new_ids if i not in out} | set(done["filled"]))
         db_job = s.get(Job, job.id)  # what the check did, on the job (the dashboard's job list shows params)

@@ -21,7 +21,7 @@ from server.core.config import Settings
 from server.core.db import Database, check_at_head
 from server.core.logging import bind_worker
 from server.core.metrics import WorkerMetrics
-from server.store import gc, jobs, pool, rounds
+from server.store import gc, jobs, pool, rounds, tracks
 from server.store.jobs import LeaseLost
 from server.store.tables import LABEL_JOB, ROUND_JOB, Job, Scene, WorkerHeartbeat, host_path, utcnow
 from server.worker import labelling
@@ -179,7 +179,7 @@ class Worker:
                 unused = pool.num_unused(s, scene)
                 track = (conf or {}).get("track")
                 if track is not None and unused >= self.settings.round_min_new:
-                    unused -= len(pool.held_ids(s, scene, track))  # the freeze would leave them for later
+                    unused -= len(tracks.held_ids(s, scene, track))  # the freeze would leave them for later
                 if unused >= self.settings.round_min_new and rounds.queue(s, scene, "auto")[1]:
                     queued += 1
                     logger.info("queued a round for %s (%d new labels)", scene, unused)

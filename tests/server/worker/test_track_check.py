@@ -1,4 +1,4 @@
-"""The rounds' track check (`server.store.pool.track_check`, scene conf ``track``): when a round freezes its
+"""The rounds' track check (`server.store.tracks.track_check`, scene conf ``track``): when a round freezes its
 new images, a label off the path of the same client's other labels is rejected, a label whose window still
 has an upload waiting for the teacher is held for a later round, and uploads without a client id or a
 capture time are judged as before. Real uploads through the app into real SQLite."""
