@@ -58,15 +58,21 @@ def _label(db: Database, ids: list[int], frames, skip: tuple[int, ...] = (), fir
                 job.state = DONE
 
 
-def _freeze(db: Database, extent_m: float):
+def _freeze_with(db: Database, conf: dict, extent: float):
+    """A round job frozen with the track check ``conf``: ((its new image ids, its round id), the job's params)."""
     with db.write() as s:
         job = Job(kind="round", scene="smoke")
         s.add(job)
         s.flush()
-        row = rounds.freeze(s, job, base_version=1, capacity=None, track=(REJECT_ONLY, extent_m))
+        row = rounds.freeze(s, job, base_version=1, capacity=None, track=(conf, extent))
         job = s.get(Job, job.id)
         job.state = DONE  # as if trained: the scene may open its next round
-        return (list(row.image_ids) if row else []), dict(job.params or {})
+        return (list(row.image_ids), row.id) if row else ([], None), dict(job.params or {})
+
+
+def _freeze(db: Database, extent_m: float):
+    (ids, _), params = _freeze_with(db, REJECT_ONLY, extent_m)
+    return ids, params
 
 
 def _setting(data_dir, smoke_dataset):
@@ -191,12 +197,7 @@ def test_with_complete_the_track_corrects_a_near_miss_and_fills_a_frame_the_gate
     _label(db, ids, frames, skip=(3, 9))
     _reject(db, ids[3], "too_few_inliers: 12")  # the path knows where the camera was
     _reject(db, ids[9], "too_few_features: 4")  # a blank image gets no pose
-    with db.write() as s:
-        job = Job(kind="round", scene="smoke")
-        s.add(job)
-        s.flush()
-        row = rounds.freeze(s, job, base_version=1, capacity=None, track=({"complete": True}, extent))
-        frozen, params = list(row.image_ids), dict(s.get(Job, job.id).params)
+    (frozen, _), params = _freeze_with(db, {"complete": True}, extent)
     assert frozen == [i for k, i in enumerate(ids) if k != 9]  # the near miss stays, corrected; 3 joins
     assert (params["track_corrected"], params["track_filled"], params["track_rejected"]) == (1, 1, 0)
     with db.session() as s:
@@ -206,16 +207,6 @@ def test_with_complete_the_track_corrects_a_near_miss_and_fills_a_frame_the_gate
             assert np.linalg.norm(np.array(label.t) - frames[k].pose.t) < 0.1  # back on the path
         assert s.get(Image, ids[3]).status == LABELLED and s.get(Image, ids[9]).status == REJECTED
 
-
-def _freeze_with(db: Database, conf: dict, extent: float):
-    with db.write() as s:
-        job = Job(kind="round", scene="smoke")
-        s.add(job)
-        s.flush()
-        row = rounds.freeze(s, job, base_version=1, capacity=None, track=(conf, extent))
-        job = s.get(Job, job.id)
-        job.state = DONE
-        return (list(row.image_ids), row.id) if row else ([], None), dict(job.params or {})
 
 
 def test_with_complete_a_label_an_earlier_round_used_is_never_changed(data_dir, smoke_dataset):
