@@ -82,9 +82,9 @@ def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
     import numpy as np
 
     from server.data.synth.trajectory import FRAME_INTERVAL_S
-    from server.teacher.accuracy import default_conf as wrong
-    from server.teacher.track import REASON, complete
-    from shared.geometry import Pose, position_error, rotation_error_deg
+    from server.teacher.accuracy import pose_quality
+    from server.teacher.track import REASON, complete, fillable
+    from shared.geometry import Pose
 
     out = {}
     for scan in bench.inference_scans():
@@ -96,18 +96,14 @@ def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
             np.array([r.get("t", [np.nan] * 3) for r in rows], dtype=np.float64),
             np.array([r.get("q", [1.0, 0.0, 0.0, 0.0]) for r in rows], dtype=np.float64),
             np.array([r["accepted"] for r in rows]),
-            np.array([not r["accepted"] and r["reason"] != "too_few_features" for r in rows]), extent)
+            np.array([not r["accepted"] and fillable(r["reason"]) for r in rows]), extent)
         done = []
         for r, kind, t, q in zip(rows, kinds, positions, quats, strict=True):
             r = dict(r)
             if kind is None and r["accepted"]:
                 r["accepted"], r["reason"] = False, REASON
             elif kind in ("corrected", "filled"):
-                pose, gt = Pose(t, q), truth[r["frame"]]
-                r.update(accepted=True, reason=None, track=kind, t=pose.t.tolist(), q=pose.q.tolist(),
-                         error_m=float(position_error(pose, gt)), error_deg=float(rotation_error_deg(pose, gt)))
-                r["wrong"] = r["error_m"] > wrong["wrong_fraction_of_extent"] * extent or \
-                    r["error_deg"] > wrong["wrong_deg"]
+                r.update(accepted=True, reason=None, track=kind, **pose_quality(Pose(t, q), truth[r["frame"]], extent))
             done.append(r)
         out[scan.name] = done
     return out

@@ -52,9 +52,10 @@ def freeze(s: Session, job: Job, base_version: int, capacity: Capacity,
     None when there is nothing new (the caller finishes the job as skipped).
 
     ``track`` (the scene's track-check conf and its extent in metres; None: off): first the unused labels
-    go through `tracks.track_check`, whose rejections leave the pool and whose held labels wait for a later
-    round. Under the scene's row lock (the caller holds the job's): two round jobs of one scene never freeze
-    the same images, and the reservoir's counter on the scene row is updated by one transaction at a time."""
+    go through `tracks.track_check`: its rejections leave the pool, its held labels wait for a later round,
+    its corrected labels carry the track's pose and its filled images join this round. Under the scene's
+    row lock (the caller holds the job's): two round jobs of one scene never freeze the same images, and the
+    reservoir's counter on the scene row is updated by one transaction at a time."""
     lock_scene(s, job.scene)
     new_ids = pool.unused_ids(s, job.scene)  # read once: on PostgreSQL a label may land meanwhile
     if track is not None and new_ids:

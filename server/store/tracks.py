@@ -75,10 +75,11 @@ def _waiting(s: Session, scene: str, client: str) -> np.ndarray:
 
 def _near(times: np.ndarray, around: np.ndarray, reach: float) -> np.ndarray:
     """Which of ``times`` lie within ``reach`` of one of ``around`` (sorted)."""
-    k = np.clip(np.searchsorted(around, times), 1, len(around)) if len(around) else None
-    if k is None:
+    if not len(around):
         return np.zeros(len(times), bool)
-    return np.minimum(np.abs(times - around[k - 1]), np.abs(around[np.minimum(k, len(around) - 1)] - times)) <= reach
+    after = np.minimum(np.searchsorted(around, times), len(around) - 1)  # the first at or after, or the last
+    before = np.maximum(after - 1, 0)
+    return np.minimum(np.abs(times - around[before]), np.abs(times - around[after])) <= reach
 
 
 def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[int]) -> dict[str, list[int]]:
@@ -94,12 +95,11 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[i
     of the client that the frame gate rejected (not as blank, ``too_few_features``) within ``window_s`` of
     a judged label takes the track's pose and joins the pool (``track_filled``); only an off-track label
     without a track pose is rejected."""
-    from server.teacher.track import REASON, default_conf, residuals
+    from server.teacher.track import REASON, default_conf, off_track, residuals
 
     conf = {**default_conf, **(conf or {})}
     held = held_ids(s, scene, conf, ids)
     out: dict[str, list[int]] = {"rejected": [], "held": sorted(held), "corrected": [], "filled": []}
-    limit = conf["max_residual"] * extent_m
     for client, mine in _tracked(s, scene, ids).items():
         judged = [im for im in mine if im.id not in held]
         if not judged:
@@ -114,9 +114,10 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[i
         position = {im.id: k for k, (im, _, _) in enumerate(track)}
         res = residuals(np.array([t for _, t, _ in track]), _positions(track), extent_m, conf,
                         targets=np.array([position[im.id] for im in judged]))
+        off = off_track(res, extent_m, conf)
         for im in judged:
             r, label = res[position[im.id]], track[position[im.id]][2]
-            if np.isfinite(r) and r > limit:
+            if off[position[im.id]]:
                 im.status, label.accepted = REJECTED, False
                 label.reason = f"{REASON}: {r:.3f} m from its neighbours' path"
                 out["rejected"].append(im.id)
@@ -131,7 +132,7 @@ def _complete(s: Session, scene: str, client: str, judged: list[Image], track: l
               extent_m: float, out: dict[str, list[int]]) -> None:
     """`track_check` with ``complete``: one client's judged labels corrected or rejected, its frame-gate
     rejections near them filled (into ``out``)."""
-    from server.teacher.track import REASON, complete
+    from server.teacher.track import REASON, complete, fillable
 
     times = np.sort(np.array([capture_time(im) for im in judged]))
     waiting = np.sort(_waiting(s, scene, client))
@@ -140,7 +141,7 @@ def _complete(s: Session, scene: str, client: str, judged: list[Image], track: l
             select(Image, Label).join(Label, Label.image_id == Image.id).where(
                 Image.scene == scene, Image.client_id == client, Image.status == REJECTED,
                 Label.accepted.is_(False))).all())
-        if t is not None and not (label.reason or "").startswith(("too_few_features", REASON))]
+        if t is not None and fillable(label.reason)]
     # the refused frames next to a judged label and no upload still with the teacher (which could change
     # their track pose: they wait, as held labels do)
     gaps = [g for g, near, busy in zip(gaps, _near(np.array([t for _, t, _ in gaps]), times, conf["window_s"]),

@@ -45,10 +45,7 @@ def evaluate_teacher(teacher: Teacher, frames: list[Frame], intrinsics: Intrinsi
         row = {"scan": frame.scan, "frame": frame.index, "accepted": result.accepted, "reason": result.reason,
                "ms": result.ms, "cpu_ms": cpu_ms, "inliers": result.inliers, "inlier_ratio": result.inlier_ratio}
         if result.accepted:
-            row["t"], row["q"] = result.pose.t.tolist(), result.pose.q.tolist()
-            row["error_m"] = float(position_error(result.pose, frame.pose))
-            row["error_deg"] = float(rotation_error_deg(result.pose, frame.pose))
-            row["wrong"] = row["error_m"] > wrong_m or row["error_deg"] > conf["wrong_deg"]
+            row |= pose_quality(result.pose, frame.pose, scene_extent_m, conf)
         rows.append(row)
         if progress:
             progress(n + 1, len(frames), {"stage": "localize"})
@@ -59,6 +56,15 @@ def evaluate_teacher(teacher: Teacher, frames: list[Frame], intrinsics: Intrinsi
                            for scan in dict.fromkeys(r["scan"] for r in rows)}
     summary["rows"] = rows
     return summary
+
+
+def pose_quality(pose, truth, scene_extent_m: float, conf: dict | None = None) -> dict:
+    """A label's row fields against ground truth: ``t``, ``q``, ``error_m``, ``error_deg`` and ``wrong``
+    (off by more than ``wrong_fraction_of_extent`` × extent or ``wrong_deg``)."""
+    conf = {**default_conf, **(conf or {})}
+    error_m, error_deg = float(position_error(pose, truth)), float(rotation_error_deg(pose, truth))
+    return {"t": pose.t.tolist(), "q": pose.q.tolist(), "error_m": error_m, "error_deg": error_deg,
+            "wrong": error_m > conf["wrong_fraction_of_extent"] * scene_extent_m or error_deg > conf["wrong_deg"]}
 
 
 def summarize_labels(rows: list[dict]) -> dict:

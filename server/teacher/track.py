@@ -5,13 +5,14 @@ hundreds of inliers, a tight covariance and candidates that agree (docs/teacher.
 smoothly, though, and its uploads come with a client id and a capture time. So each accepted label of a
 client is compared with a smooth local model of that client's *other* accepted labels around it: a
 polynomial in time (``degree``), fitted by iteratively reweighted least squares (a Huber-like weight, so one
-wrong neighbour does not drag the fit), over the labels within ``window_s`` on both sides. The label is
-rejected (``"track_inconsistent"``) when its position sits farther from that fit's prediction than
-``max_residual`` × the scene's extent.
+wrong neighbour does not drag the fit), over the labels within ``window_s`` on both sides. The label is off
+track (`off_track`) when its position sits farther from that fit's prediction than ``max_residual`` × the
+scene's extent; `complete` then gives it the track's pose (and fills refused frames between on-track
+labels), or, reject-only (``complete`` false, `judge_rows`), rejects it (``"track_inconsistent"``).
 
-The check only ever rejects: a frame without enough neighbours (fewer than ``min_neighbours``, or none on
-one side: the model would extrapolate) keeps the single-frame gate's decision, and a label rejected before
-(by the frame gate, or by an earlier check) is no neighbour. It reads positions only; a label off by
+A frame without enough neighbours (fewer than ``min_neighbours``, or none on one side: the model would
+extrapolate) keeps the single-frame gate's decision, and a label rejected before (by the frame gate, or by
+an earlier check) is no neighbour. It reads positions only; a label off by
 rotation alone is the single-frame gate's to judge. It assumes uploads dense in time relative to the
 motion (the presets' scans stand for 2 Hz at a slow walk, frames ≈ 0.15 m apart); a client that uploads
 one frame a minute gets no verdict, not a wrong one.
@@ -34,6 +35,12 @@ default_conf = {
 }
 
 REASON = "track_inconsistent"
+
+
+def fillable(reason: str | None) -> bool:
+    """Whether a frame the label gate refused for ``reason`` may take the track's pose: not a blank image
+    (``too_few_features``), and not one the track itself rejected."""
+    return not (reason or "").startswith(("too_few_features", REASON))
 
 
 class _Path:
@@ -60,9 +67,9 @@ class _Path:
         the very same time)."""
         near = self.neighbours(at, skip)
         dt = self.t[near] - at
-        if len(near) < self.conf["min_neighbours"] or not ((dt < 0).any() and (dt > 0).any()) or (dt == 0).any():
-            return None
-        if len(np.unique(dt)) < len(dt):  # two labels at one time: a clock too coarse to order the frames
+        # too few, none on one side, or two at one time (also ``at``'s): a clock too coarse to order frames
+        if len(near) < self.conf["min_neighbours"] or not ((dt < 0).any() and (dt > 0).any()) or \
+                len(np.unique(np.append(dt, 0.0))) < len(dt) + 1:
             return None
         A = np.vander(dt, self.conf["degree"] + 1)  # highest power first: the constant term is the last column
         y, w = self.p[near], np.ones(len(dt))
@@ -75,6 +82,14 @@ class _Path:
             sigma = max(1.4826 * float(np.median(r)), self.floor)
             w = np.sqrt(np.minimum(1.0, self.conf["huber_k"] * sigma / np.maximum(r, 1e-12)))
         return coef[-1]  # the fit at dt = 0
+
+
+def off_track(residual: np.ndarray, extent_m: float, conf: dict | None = None) -> np.ndarray:
+    """Which labels sit off their neighbours' path: a verdict (finite ``residual``) beyond ``max_residual``
+    × extent."""
+    limit = {**default_conf, **(conf or {})}["max_residual"] * extent_m
+    r = np.asarray(residual, dtype=np.float64)
+    return np.isfinite(r) & (r > limit)
 
 
 def residuals(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None,
@@ -117,7 +132,7 @@ def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accept
     r = np.full(len(t), np.nan)
     acc = np.flatnonzero(accepted)
     r[acc] = residuals(t[acc], p_in[acc], extent_m, conf)
-    on = accepted & ~(np.isfinite(r) & (r > conf["max_residual"] * extent_m))
+    on = accepted & ~off_track(r, extent_m, conf)
     path = _Path(t, p_in, on, extent_m, conf)
     kinds: list[str | None] = [None] * len(t)
     p_out, q_out = p_in.copy(), q_in.copy()
@@ -147,26 +162,20 @@ def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accept
 
 def judge(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None) -> list[str | None]:
     """Per label: None (consistent with its neighbours, or no verdict) or ``"track_inconsistent"``."""
-    conf = {**default_conf, **(conf or {})}
-    r = residuals(times, positions, extent_m, conf)
-    limit = conf["max_residual"] * extent_m
-    return [REASON if np.isfinite(x) and x > limit else None for x in r]
+    return [REASON if x else None for x in off_track(residuals(times, positions, extent_m, conf), extent_m, conf)]
 
 
 def judge_rows(rows: list[dict], extent_m: float, frame_interval_s: float, conf: dict | None = None) -> list[dict]:
     """`accuracy.evaluate_teacher` rows of one scan (one client), frames captured every ``frame_interval_s``:
-    the same rows, each accepted one that fails the check turned into a rejection with its reason (and
-    ``"track_residual_m"`` on every row that got a verdict). Rejected rows are passed through."""
+    the same rows, each accepted one that fails the check turned into a rejection with its reason. Rejected
+    rows are passed through."""
     index = [k for k, r in enumerate(rows) if r["accepted"]]
     out = [dict(r) for r in rows]
     if not index:
         return out
     times = np.array([rows[k]["frame"] * frame_interval_s for k in index])
-    res = residuals(times, np.array([rows[k]["t"] for k in index]), extent_m, conf)
-    limit = {**default_conf, **(conf or {})}["max_residual"] * extent_m
-    for k, x in zip(index, res, strict=True):
-        if np.isfinite(x):
-            out[k]["track_residual_m"] = float(x)
-            if x > limit:
-                out[k]["accepted"], out[k]["reason"] = False, REASON
+    verdict = judge(times, np.array([rows[k]["t"] for k in index]), extent_m, conf)
+    for k, reason in zip(index, verdict, strict=True):
+        if reason is not None:
+            out[k]["accepted"], out[k]["reason"] = False, reason
     return out
