@@ -8,7 +8,11 @@ its bytes (and its name) survive a power cut:
   On an exception nothing is left behind and the final name is untouched.
 * `publish_dir`: the same for a directory whose files were already written and fsynced (checkpoints in
   the registry, verified downloads in the client cache).
-* `fsync_file`, `fsync_dir`: the two primitives.
+* `fsync_file`, `fsync_dir`: the two primitives; `make_dirs`: ``mkdir -p`` whose new entries are durable.
+* ``atomic_write(path, data, sync=False)`` then ``group_sync(path).sync()``: durability shared by many
+  writes (the upload route's blobs, docs/input.md, "Batched blob durability"): each write is atomic
+  (temporary file, rename) but not yet durable; the threads that then call `GroupSync.sync` share one
+  ``syncfs`` that started after their write, one journal flush instead of two fsyncs per file.
 * `built`: whether something built once (a cache, a stage) is already there, asked under an exclusive
   lock so that the process that finds it missing builds it while the others wait (POSIX `flock`).
 * `is_disk_full`: whether an OSError means no space (ENOSPC) or quota (EDQUOT) left. Such a failure
@@ -20,10 +24,13 @@ The temporary names start with ``.tmp-`` (or the caller's prefix) so directory s
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import os
 import shutil
+import sys
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -44,6 +51,83 @@ def fsync_file(path: Path) -> None:
         os.fsync(f.fileno())
 
 
+def sync_filesystem(path: Path) -> None:
+    """Make everything written (data, names, directories) on ``path``'s filesystem before this call durable:
+    Linux ``syncfs(2)``, which waits for the writeback and, since Linux 5.8, reports its errors (OSError);
+    elsewhere ``sync()``, or nothing on Windows."""
+    if os.name == "nt":
+        return
+    if _syncfs is None:
+        os.sync()
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        if _syncfs(fd) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"syncfs({path}): {os.strerror(err)}")
+    finally:
+        os.close(fd)
+
+
+def _load_syncfs():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(None, use_errno=True).syncfs
+    except (OSError, AttributeError):
+        return None
+
+
+_syncfs = _load_syncfs()
+
+
+class GroupSync:
+    """``sync()`` returns once a `sync_filesystem` that started after the call has finished; concurrent
+    callers share it (the first caller that finds none pending runs it, the others wait for it). So N
+    threads that each wrote a file and then call ``sync()`` cost one or two syncfs, not 2N fsyncs, and none
+    returns before its own write is durable. A failed syncfs raises in every caller that waited for it."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._cond = threading.Condition()
+        self._started = self._done = 0  # generations: a sync started / finished
+        self._errors: dict[int, BaseException] = {}
+
+    def sync(self) -> None:
+        with self._cond:
+            target = self._started + 1  # one that is running now may have started before our write
+            while self._done < target:
+                if self._started == self._done:  # none running: run generation `target` ourselves
+                    self._started = target
+                    self._cond.release()
+                    try:
+                        sync_filesystem(self.path)
+                        error = None
+                    except OSError as e:
+                        error = e
+                    finally:
+                        self._cond.acquire()
+                    self._done = target
+                    if error is not None:
+                        self._errors[target] = error
+                    self._errors.pop(target - 8, None)  # a waiter has long woken by then
+                    self._cond.notify_all()
+                else:
+                    self._cond.wait()
+            if (error := self._errors.get(target)) is not None:
+                raise error
+
+
+_group_syncs: dict[Path, GroupSync] = {}
+_group_syncs_lock = threading.Lock()
+
+
+def group_sync(path: Path) -> GroupSync:
+    """The process's `GroupSync` of a directory (its filesystem)."""
+    with _group_syncs_lock:
+        return _group_syncs.setdefault(Path(path), GroupSync(Path(path)))
+
+
 def fsync_dir(path: Path) -> None:
     """Flush a directory's entries (a create, rename or delete inside it) to disk.
 
@@ -59,26 +143,43 @@ def fsync_dir(path: Path) -> None:
 
 
 @contextmanager
-def atomic_open(path: Path, prefix: str = TMP_PREFIX) -> Iterator[BinaryIO]:
-    """``with atomic_open(p) as f: f.write(...)``: `p` gets all of it, durably, or keeps what it had."""
+def atomic_open(path: Path, prefix: str = TMP_PREFIX, sync: bool = True) -> Iterator[BinaryIO]:
+    """``with atomic_open(p) as f: f.write(...)``: `p` gets all of it, durably, or keeps what it had.
+    ``sync=False``: atomic but durable only after a later `sync_filesystem`."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix)
     try:
         with os.fdopen(fd, "wb") as f:
             yield f
-            f.flush()
-            os.fsync(f.fileno())
+            if sync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    fsync_dir(path.parent)
+    if sync:
+        fsync_dir(path.parent)
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Replace `path` with `data` atomically and durably (see `atomic_open`)."""
-    with atomic_open(path) as f:
+def atomic_write(path: Path, data: bytes, sync: bool = True) -> None:
+    """Replace `path` with `data` atomically and durably (see `atomic_open`; ``sync=False``: durable after
+    the next `sync_filesystem`)."""
+    with atomic_open(path, sync=sync) as f:
         f.write(data)
+
+
+def make_dirs(directory: Path, sync: bool = True) -> None:
+    """Create missing directories, fsyncing each parent whose entry is new (none once they exist)."""
+    if directory.is_dir():
+        return
+    make_dirs(directory.parent, sync)
+    try:
+        directory.mkdir()
+    except FileExistsError:
+        return
+    if sync:
+        fsync_dir(directory.parent)
 
 
 def publish_dir(staging: Path, final: Path) -> None:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from shared.durable import atomic_open, atomic_write, fsync_dir, publish_dir
+from shared.durable import atomic_open, atomic_write, fsync_dir, group_sync, make_dirs, publish_dir
 
 CHUNK = 1 << 20
 
@@ -42,7 +42,8 @@ class ObjectInfo:
 
 
 class ObjectStore(Protocol):
-    def put(self, key: str, data: bytes) -> None: ...  # atomic and durable once it returns
+    def put(self, key: str, data: bytes, sync: bool = True) -> None: ...  # atomic; durable (sync=False: after sync())
+    def sync(self) -> None: ...  # every put made before the call is durable once it returns
     def put_file(self, key: str, path: Path) -> None: ...
     def get(self, key: str) -> bytes: ...
     def iter_bytes(self, key: str, etag: str | None = None) -> Iterator[bytes]: ...  # etag: refuse a change
@@ -90,10 +91,13 @@ class LocalStore:
     def uri(self, key: str) -> str:
         return str(self.path(key))
 
-    def put(self, key: str, data: bytes) -> None:
+    def put(self, key: str, data: bytes, sync: bool = True) -> None:
         path = self.path(key)
-        make_dirs(path.parent)
-        atomic_write(path, data)
+        make_dirs(path.parent, sync)
+        atomic_write(path, data, sync)
+
+    def sync(self) -> None:  # concurrent callers share one syncfs (`shared.durable.group_sync`)
+        group_sync(self.root).sync()
 
     def put_file(self, key: str, path: Path) -> None:
         dest = self.path(key)
@@ -175,18 +179,6 @@ def _local_etag(st: os.stat_result) -> str:
     return f"{st.st_mtime_ns}-{st.st_size}"
 
 
-def make_dirs(directory: Path) -> None:
-    """Create missing directories, fsyncing each parent whose entry is new (none once they exist)."""
-    if directory.is_dir():
-        return
-    make_dirs(directory.parent)
-    try:
-        directory.mkdir()
-    except FileExistsError:
-        return
-    fsync_dir(directory.parent)
-
-
 class S3Store:
     """Objects ``<prefix><key>`` in ``bucket`` (``client``: a boto3 S3 client); downloads for
     `materialise` go to ``cache_dir/<key>``."""
@@ -200,8 +192,11 @@ class S3Store:
     def uri(self, key: str) -> str:
         return f"s3://{self.bucket}/{self._key(key)}"
 
-    def put(self, key: str, data: bytes) -> None:
+    def put(self, key: str, data: bytes, sync: bool = True) -> None:  # a PUT is durable when it returns
         self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=data)
+
+    def sync(self) -> None:
+        pass
 
     def put_file(self, key: str, path: Path) -> None:
         self.client.upload_file(str(path), self.bucket, self._key(key))  # multipart above 8 MB, atomic at the end

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -95,3 +98,79 @@ def test_publish_dir_refuses_to_overwrite_a_published_directory(tmp_path: Path):
         durable.publish_dir(staging, tmp_path / "v1")
     assert (tmp_path / "v1" / "weights.pt").read_bytes() == b"published"
     assert (staging / "weights.pt").read_bytes() == b"other"
+
+
+def test_an_unsynced_write_is_atomic_and_calls_no_fsync(tmp_path: Path, monkeypatch):
+    """``sync=False``: the same rename into place, no temporary file left, and no fsync (a later
+    `GroupSync.sync` makes it durable)."""
+    synced: list[int] = []
+    monkeypatch.setattr(os, "fsync", synced.append)
+    (tmp_path / "a.bin").write_bytes(b"old")
+    durable.atomic_write(tmp_path / "a.bin", b"new", sync=False)
+    durable.make_dirs(tmp_path / "x" / "y", sync=False)
+    assert (tmp_path / "a.bin").read_bytes() == b"new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "x"]
+    assert (tmp_path / "x" / "y").is_dir()
+    assert synced == []
+
+
+@pytest.mark.skipif(os.name == "nt", reason="no syncfs on Windows")
+def test_sync_filesystem_works_on_a_real_directory_and_refuses_a_missing_one(tmp_path: Path):
+    durable.sync_filesystem(tmp_path)  # no error
+    with pytest.raises(FileNotFoundError):
+        durable.sync_filesystem(tmp_path / "missing")
+
+
+def _call_sync_from_threads(gs: durable.GroupSync, threads: int, calls: int) -> list[tuple[float, float]]:
+    spans: list[tuple[float, float]] = []
+    lock = threading.Lock()
+
+    def caller():
+        for _ in range(calls):
+            start = time.monotonic()
+            gs.sync()
+            with lock:
+                spans.append((start, time.monotonic()))
+
+    workers = [threading.Thread(target=caller) for _ in range(threads)]
+    for t in workers:
+        t.start()
+    for t in workers:
+        t.join()
+    return spans
+
+
+def test_group_sync_returns_only_after_a_sync_that_started_after_the_call_and_shares_syncs(tmp_path, monkeypatch):
+    """The promise a caller relies on (its write, made before the call, is durable when it returns), and
+    the point of it: concurrent callers share syncs."""
+    syncs: list[tuple[float, float]] = []
+
+    def slow_sync(path):
+        start = time.monotonic()
+        time.sleep(0.02)  # a syncfs that takes a while, so callers pile up behind it
+        syncs.append((start, time.monotonic()))
+
+    monkeypatch.setattr(durable, "sync_filesystem", slow_sync)
+    spans = _call_sync_from_threads(durable.GroupSync(tmp_path), threads=16, calls=4)
+    assert len(spans) == 64
+    for called, returned in spans:
+        assert any(called <= start and end <= returned for start, end in syncs)
+    assert len(syncs) <= len(spans) // 2  # shared: 16 callers at a time wait for one or two syncs
+
+
+def test_a_failed_group_sync_raises_in_its_caller_and_the_next_one_is_tried_afresh(tmp_path, monkeypatch):
+    def failing_sync(path):
+        raise OSError(errno.EIO, "writeback failed")
+
+    monkeypatch.setattr(durable, "sync_filesystem", failing_sync)
+    gs = durable.GroupSync(tmp_path)
+    with pytest.raises(OSError) as e:
+        gs.sync()
+    assert e.value.errno == errno.EIO
+    monkeypatch.setattr(durable, "sync_filesystem", lambda path: None)
+    gs.sync()  # the next generation succeeds: the failure was that sync's, not the store's for good
+
+
+def test_group_sync_is_one_per_directory():
+    assert durable.group_sync(Path("/tmp")) is durable.group_sync(Path("/tmp"))
+    assert durable.group_sync(Path("/tmp")) is not durable.group_sync(Path("/var"))

@@ -2,9 +2,10 @@
 
 Order of checks: auth (401/403, `AuthMiddleware`, before the body) -> scene
 (404) -> media type (415) -> idempotency key in flight (409) -> body
-(413, bounded while it streams) -> metadata and image (422) -> blob (`server.store.blobs.put_blob`,
-fsynced) -> image row + label job (`server.store.images.create_upload`, through the process's group-commit
-writer, `server.store.group_commit`: committed with synchronous=FULL before the 201) -> 201. Nothing is
+(413, bounded while it streams) -> metadata and image (422) -> blob (`server.store.blobs.put_blob`: written
+and renamed, then made durable by a syncfs shared with the concurrent uploads, `shared.durable.GroupSync`)
+-> image row + label job (`server.store.images.create_upload`, through the process's group-commit writer,
+`server.store.group_commit`: committed with synchronous=FULL before the 201) -> 201. Nothing is
 written before every check passed. A full disk (blob or database) is 507 `insufficient_storage`.
 """
 
@@ -133,16 +134,19 @@ async def _in_thread(fn, *args):
 
 
 def _check_and_write_blob(settings: Settings, data: bytes, info: imagecheck.ImageInfo) -> StoredBlob:
-    """Hash, decode check (422), then the blob (fsynced): the row comes after, so a crash between them leaves
-    an orphan blob (collected by `server.store.gc`), never a row without its bytes. On the upload threads:
-    hashing, decoding and fsync release the GIL, and the event loop must not wait to take it back."""
+    """Hash, decode check (422), then the blob, durable before this returns (written without fsync, then one
+    syncfs shared with the concurrent uploads): the row comes after, so a crash between them leaves an
+    orphan blob (collected by `server.store.gc`), never a row without its bytes. On the upload threads:
+    hashing, decoding and syncing release the GIL, and the event loop must not wait to take it back."""
     sha = hashlib.sha256(data).hexdigest()  # once: the fingerprint and the blob name both use it
     try:
         imagecheck.decode_check(data, info)
     except imagecheck.InvalidImage as e:
         raise ApiError(422, e.error, str(e)) from e
     try:
-        _, rel = put_blob(blob_store(settings), data, info.content_type, sha256=sha)
+        store = blob_store(settings)
+        _, rel = put_blob(store, data, info.content_type, sha256=sha, sync=False)
+        store.sync()  # also when the blob was there: its writer may still be waiting for this sync
     except OSError as e:
         if is_disk_full(e):
             raise _storage_full(e) from e

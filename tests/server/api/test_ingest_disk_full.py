@@ -106,3 +106,27 @@ def test_database_disk_full_is_507_and_commits_nothing(tmp_path):
             assert retry.status_code == 201, retry.text
             assert rows(db) == (2, 2, 0)
         db.dispose()
+
+
+def test_a_disk_full_found_by_the_blob_sync_is_507_and_commits_nothing(tmp_path, monkeypatch):
+    """A blob is written without fsync and made durable by a syncfs shared with concurrent uploads; on
+    a delayed-allocation filesystem ENOSPC surfaces only there. The row must not commit before it."""
+    import errno
+
+    from server.store.objects import LocalStore
+
+    def full(self):
+        raise OSError(errno.ENOSPC, "No space left on device (at writeback)")
+
+    settings, db, client = _app(tmp_path / "data")
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "sync-1"}
+    jpeg = encode(".jpg", width=160, height=120)
+    with client:
+        monkeypatch.setattr(LocalStore, "sync", full)
+        assert_507(client.post(URL, content=jpeg, headers=headers))
+        assert rows(db) == (0, 0, 0)  # no image row, no job, the key freed
+        monkeypatch.undo()
+        retry = client.post(URL, content=jpeg, headers=headers)
+        assert retry.status_code == 201, retry.text
+        assert rows(db) == (1, 1, 1)
+    db.dispose()
