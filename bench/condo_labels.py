@@ -49,7 +49,7 @@ def quality(bench, teacher: str) -> dict:
     """Accepted / wrong-accepted rates and errors of the cached labels, all inference scans together, and
     per scan under ``scans`` (each condition's rates: the teacher's goals are per condition); the same
     after the track check under ``track`` (rejecting off-track labels) and ``track_complete`` (the track
-    completing them, `completed_rows`)."""
+    completing them; both `track_rows`)."""
     from server.teacher.accuracy import summarize_labels
 
     def rates(rows: list[dict]) -> dict:
@@ -59,26 +59,18 @@ def quality(bench, teacher: str) -> dict:
         return rates([r for rows in per_scan.values() for r in rows]) | {
             "scans": {scan: rates(rows) for scan, rows in per_scan.items()}}
 
-    return summary(bench.teacher_rows(teacher)) | {"track": summary(track_rows(bench, teacher)),
-                                                  "track_complete": summary(completed_rows(bench, teacher))}
+    return summary(bench.teacher_rows(teacher)) | {
+        "track": summary(track_rows(bench, teacher, {"complete": False})),
+        "track_complete": summary(track_rows(bench, teacher, {"complete": True}))}
 
 
-def track_rows(bench, teacher: str) -> dict[str, list[dict]]:
-    """`Bench.teacher_rows` after the track check (`server.teacher.track`): each scan is one client whose
-    frames are captured every `FRAME_INTERVAL_S`."""
-    from server.data.synth.trajectory import FRAME_INTERVAL_S
-    from server.teacher.track import judge_rows
-
-    scene = {s.name: s.scene for s in bench.inference_scans()}
-    return {name: judge_rows(rows, bench.dataset.scene_extent_m[scene[name]], FRAME_INTERVAL_S)
-            for name, rows in bench.teacher_rows(teacher).items()}
-
-
-def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
-    """`Bench.teacher_rows` completed by the track (`server.teacher.track.complete`; each scan one client at
-    `FRAME_INTERVAL_S`): a corrected or filled row carries the track's pose, ``"track"`` (its kind) and its
-    error against ground truth, judged as `evaluate_teacher` judges a label; an off-track label without a
-    track pose becomes a rejection. Frames the frame gate found blank (``too_few_features``) are not filled."""
+def track_rows(bench, teacher: str, conf: dict | None = None) -> dict[str, list[dict]]:
+    """`Bench.teacher_rows` after the track check (`server.teacher.track.complete` with ``conf``; by default
+    what `condo scene init --track` does, and so what `condo bench condo --track` learns from; each scan is
+    one client whose frames are captured every `FRAME_INTERVAL_S`): a corrected or filled row carries the
+    track's pose, ``"track"`` (its kind) and its error against ground truth, judged as `evaluate_teacher`
+    judges a label; an off-track label without a track pose (every one, reject-only) becomes a rejection.
+    Frames the frame gate found blank (``too_few_features``) are not filled."""
     import numpy as np
 
     from server.data.synth.trajectory import FRAME_INTERVAL_S
@@ -96,7 +88,7 @@ def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
             np.array([r.get("t", [np.nan] * 3) for r in rows], dtype=np.float64),
             np.array([r.get("q", [1.0, 0.0, 0.0, 0.0]) for r in rows], dtype=np.float64),
             np.array([r["accepted"] for r in rows]),
-            np.array([not r["accepted"] and fillable(r["reason"]) for r in rows]), extent)
+            np.array([not r["accepted"] and fillable(r["reason"]) for r in rows]), extent, conf)
         done = []
         for r, kind, t, q in zip(rows, kinds, positions, quats, strict=True):
             r = dict(r)
@@ -107,11 +99,3 @@ def completed_rows(bench, teacher: str) -> dict[str, list[dict]]:
             done.append(r)
         out[scan.name] = done
     return out
-
-
-def checked_rows(bench, teacher: str) -> dict[str, list[dict]]:
-    """The labels `condo bench condo --track` learns from: what the track check does by default
-    (`server.teacher.track.default_conf["complete"]`: completed, else only rejected)."""
-    from server.teacher.track import default_conf
-
-    return completed_rows(bench, teacher) if default_conf["complete"] else track_rows(bench, teacher)

@@ -48,7 +48,7 @@ class Bench:
 
         # local features of the map teachers (hloc, retrieval); an unknown name fails here, before any stage runs
         self.teacher_features = features_name(teacher_features)
-        self.track = track  # the rounds learn from the labels the track check keeps (`track_rows`)
+        self.track = track  # the rounds learn from the labels the track check leaves (`track_rows`)
 
         self.dataset = load_dataset(data_dir)
         self.work, self.arch, self.seed, self.quiet = work, arch, seed, quiet
@@ -169,7 +169,7 @@ class Bench:
         from server.training.samples import Sample
         from shared.geometry import Pose
 
-        raw = labels_.checked_rows(self, teacher) if self.track else self.teacher_rows(teacher)
+        raw = labels_.track_rows(self, teacher) if self.track else self.teacher_rows(teacher)
         out = {}
         for scan in self.inference_scans():
             frames = {f.index: f for f in scan.frames}

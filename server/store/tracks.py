@@ -37,16 +37,16 @@ def capture_time(image: Image) -> float | None:
         return None
 
 
-def _tracked(s: Session, scene: str, ids: list[int] | None) -> dict[str, list[Image]]:
+def _tracked(s: Session, scene: str, ids: list[int] | None) -> dict[str, list[tuple[Image, float]]]:
     """Unused accepted labels (those of ``ids`` only, when given) with a client id and a capture time, by
-    client."""
+    client: (image, capture time) pairs."""
     query = select(Image).where(Image.scene == scene, *ACCEPTED_UNUSED, Image.client_id.is_not(None))
     if ids is not None:
         query = query.where(Image.id.in_(ids))
-    out: dict[str, list[Image]] = {}
+    out: dict[str, list[tuple[Image, float]]] = {}
     for im in s.scalars(query.order_by(Image.id)):
-        if capture_time(im) is not None:
-            out.setdefault(im.client_id, []).append(im)
+        if (t := capture_time(im)) is not None:
+            out.setdefault(im.client_id, []).append((im, t))
     return out
 
 
@@ -57,11 +57,15 @@ def held_ids(s: Session, scene: str, conf: dict | None = None, ids: list[int] | 
     from server.teacher.track import default_conf
 
     window = {**default_conf, **(conf or {})}["window_s"]
+    return _held(s, scene, _tracked(s, scene, ids), window)
+
+
+def _held(s: Session, scene: str, tracked: dict[str, list[tuple[Image, float]]], window: float) -> set[int]:
     held: set[int] = set()
-    for client, mine in _tracked(s, scene, ids).items():
-        waiting = _waiting(s, scene, client)
-        if len(waiting):
-            held.update(im.id for im in mine if np.any(np.abs(waiting - capture_time(im)) <= window))
+    for client, mine in tracked.items():
+        waiting = np.sort(_waiting(s, scene, client))
+        times = np.array([t for _, t in mine])
+        held.update(im.id for (im, _), near in zip(mine, _near(times, waiting, window), strict=True) if near)
     return held
 
 
@@ -82,45 +86,37 @@ def _near(times: np.ndarray, around: np.ndarray, reach: float) -> np.ndarray:
     return np.minimum(np.abs(times - around[before]), np.abs(times - around[after])) <= reach
 
 
+def _labelled(s: Session, scene: str, client: str, statuses: tuple[str, ...], accepted: bool) -> list[tuple]:
+    """The client's (image, capture time, label) with a capture time, images in ``statuses``."""
+    rows = s.execute(select(Image, Label).join(Label, Label.image_id == Image.id).where(
+        Image.scene == scene, Image.client_id == client, Image.status.in_(statuses),
+        Label.accepted.is_(accepted))).all()
+    return [(im, t, label) for im, label in rows if (t := capture_time(im)) is not None]
+
+
 def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[int]) -> dict[str, list[int]]:
     """The track check (`server.teacher.track`) on the unused labels ``ids`` a round is about to freeze,
     inside the freezing transaction: each one with a client id and a capture time, unless held
     (`held_ids`), is compared with that client's other accepted labels around it (those earlier rounds
     used included). Returns the ids ``rejected``, ``held``, ``corrected`` and ``filled``.
 
-    A rejected label's image becomes ``rejected`` (its label row ``accepted`` false, reason
-    ``track_inconsistent``, the pose kept for inspection); a held one stays unused for a later round. With
-    ``conf["complete"]`` the track completes the labels instead (`track.complete`): an off-track label
-    takes the track's pose (reason ``track_corrected``, the teacher's position kept in it), and an image
-    of the client that the frame gate rejected (not as blank, ``too_few_features``) within ``window_s`` of
-    a judged label takes the track's pose and joins the pool (``track_filled``); only an off-track label
-    without a track pose is rejected."""
-    from server.teacher.track import REASON, default_conf, off_track, residuals
+    With ``conf["complete"]`` (the default) the track completes the labels (`track.complete`): an off-track
+    label takes the track's pose (reason ``track_corrected``, the teacher's position kept in it), and an
+    image of the client that the frame gate rejected (not as blank, ``too_few_features``) within
+    ``window_s`` of a judged label takes the track's pose and joins the pool (``track_filled``). An
+    off-track label without a track pose (reject-only: every off-track label) is rejected: its image
+    becomes ``rejected``, its label row ``accepted`` false with reason ``track_inconsistent`` (the pose kept
+    for inspection). A held label stays unused for a later round."""
+    from server.teacher.track import default_conf
 
     conf = {**default_conf, **(conf or {})}
-    held = held_ids(s, scene, conf, ids)
+    tracked = _tracked(s, scene, ids)
+    held = _held(s, scene, tracked, conf["window_s"])
     out: dict[str, list[int]] = {"rejected": [], "held": sorted(held), "corrected": [], "filled": []}
-    for client, mine in _tracked(s, scene, ids).items():
-        judged = [im for im in mine if im.id not in held]
-        if not judged:
-            continue
-        rows = s.execute(select(Image, Label).join(Label, Label.image_id == Image.id).where(
-            Image.scene == scene, Image.client_id == client, Image.status.in_((LABELLED, EVICTED)),
-            Label.accepted.is_(True))).all()
-        track = [(im, capture_time(im), label) for im, label in rows if capture_time(im) is not None]
-        if conf["complete"]:
-            _complete(s, scene, client, judged, track, conf, extent_m, out)
-            continue
-        position = {im.id: k for k, (im, _, _) in enumerate(track)}
-        res = residuals(np.array([t for _, t, _ in track]), _positions(track), extent_m, conf,
-                        targets=np.array([position[im.id] for im in judged]))
-        off = off_track(res, extent_m, conf)
-        for im in judged:
-            r, label = res[position[im.id]], track[position[im.id]][2]
-            if off[position[im.id]]:
-                im.status, label.accepted = REJECTED, False
-                label.reason = f"{REASON}: {r:.3f} m from its neighbours' path"
-                out["rejected"].append(im.id)
+    for client, mine in tracked.items():
+        judged = [(im, t) for im, t in mine if im.id not in held]
+        if judged:
+            _judge_client(s, scene, client, judged, conf, extent_m, out)
     return {k: sorted(v) for k, v in out.items()}
 
 
@@ -128,27 +124,26 @@ def _positions(track: list) -> np.ndarray:
     return np.array([label.t if label.t is not None else [np.nan] * 3 for _, _, label in track], dtype=np.float64)
 
 
-def _complete(s: Session, scene: str, client: str, judged: list[Image], track: list, conf: dict,
-              extent_m: float, out: dict[str, list[int]]) -> None:
-    """`track_check` with ``complete``: one client's judged labels corrected or rejected, its frame-gate
+def _judge_client(s: Session, scene: str, client: str, judged: list[tuple[Image, float]], conf: dict,
+                  extent_m: float, out: dict[str, list[int]]) -> None:
+    """`track_check` for one client: its judged labels kept, corrected or rejected, its frame-gate
     rejections near them filled (into ``out``)."""
     from server.teacher.track import REASON, complete, fillable
 
-    times = np.sort(np.array([capture_time(im) for im in judged]))
-    waiting = np.sort(_waiting(s, scene, client))
-    gaps = [(im, t, label) for im, t, label in (
-        (im, capture_time(im), label) for im, label in s.execute(
-            select(Image, Label).join(Label, Label.image_id == Image.id).where(
-                Image.scene == scene, Image.client_id == client, Image.status == REJECTED,
-                Label.accepted.is_(False))).all())
-        if t is not None and fillable(label.reason)]
-    # the refused frames next to a judged label and no upload still with the teacher (which could change
-    # their track pose: they wait, as held labels do)
-    gaps = [g for g, near, busy in zip(gaps, _near(np.array([t for _, t, _ in gaps]), times, conf["window_s"]),
-                                       _near(np.array([t for _, t, _ in gaps]), waiting, conf["window_s"]),
-                                       strict=True) if near and not busy]
+    times = np.sort(np.array([t for _, t in judged]))
+    gaps = []
+    if conf["complete"]:
+        waiting = np.sort(_waiting(s, scene, client))
+        gaps = [g for g in _labelled(s, scene, client, (REJECTED,), accepted=False) if fillable(g[2].reason)]
+        # the refused frames next to a judged label and no upload still with the teacher (which could
+        # change their track pose: they wait, as held labels do)
+        gap_times = np.array([t for _, t, _ in gaps])
+        gaps = [g for g, near, busy in zip(gaps, _near(gap_times, times, conf["window_s"]),
+                                           _near(gap_times, waiting, conf["window_s"]), strict=True)
+                if near and not busy]
     # only the labels that can bear on them: the whole history would be judged again at every freeze
     reach = 2 * conf["window_s"] + conf["max_gap_s"]
+    track = _labelled(s, scene, client, (LABELLED, EVICTED), accepted=True)
     track = [f for f, keep in zip(track, _near(np.array([t for _, t, _ in track]), times, reach), strict=True)
              if keep]
     frames = track + gaps
@@ -157,7 +152,7 @@ def _complete(s: Session, scene: str, client: str, judged: list[Image], track: l
         np.array([label.q if label.q is not None else [1.0, 0.0, 0.0, 0.0] for _, _, label in frames], float),
         np.array([k < len(track) for k in range(len(frames))]),
         np.array([k >= len(track) for k in range(len(frames))]), extent_m, conf)
-    judged_ids = {im.id for im in judged}
+    judged_ids = {im.id for im, _ in judged}
     for (im, _, label), kind, p, q in zip(frames, kinds, positions, quats, strict=True):
         if kind == "filled":
             label.reason = f"track_filled: the teacher's {(label.reason or 'rejection').split(':', 1)[0]}"
@@ -172,5 +167,5 @@ def _complete(s: Session, scene: str, client: str, judged: list[Image], track: l
             out["corrected"].append(im.id)
         else:
             im.status, label.accepted = REJECTED, False
-            label.reason = f"{REASON}: off its neighbours' path, and no track pose"
+            label.reason = f"{REASON}: off its neighbours' path" + (", and no track pose" if conf["complete"] else "")
             out["rejected"].append(im.id)

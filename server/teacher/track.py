@@ -8,7 +8,8 @@ polynomial in time (``degree``), fitted by iteratively reweighted least squares 
 wrong neighbour does not drag the fit), over the labels within ``window_s`` on both sides. The label is off
 track (`off_track`) when its position sits farther from that fit's prediction than ``max_residual`` × the
 scene's extent; `complete` then gives it the track's pose (and fills refused frames between on-track
-labels), or, reject-only (``complete`` false, `judge_rows`), rejects it (``"track_inconsistent"``).
+labels), or, reject-only (``complete`` false), leaves it without one, to be rejected
+(``"track_inconsistent"``).
 
 A frame without enough neighbours (fewer than ``min_neighbours``, or none on one side: the model would
 extrapolate) keeps the single-frame gate's decision, and a label rejected before (by the frame gate, or by
@@ -123,7 +124,8 @@ def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accept
     The track's pose at a frame: the position the on-track labels' robust fit predicts at its time, the
     rotation interpolated between the nearest on-track labels before and after it (normalised linear
     interpolation), which must be at most ``max_gap_s`` apart; none where either is missing.
-    ``positions``/``quats`` of rows not accepted are ignored (any values)."""
+    ``positions``/``quats`` of rows not accepted are ignored (any values). ``conf["complete"]`` false:
+    reject-only, nothing is corrected or filled (an off-track label's kind is None)."""
     conf = {**default_conf, **(conf or {})}
     t = np.asarray(times, dtype=np.float64)
     accepted, fillable = np.asarray(accepted, bool), np.asarray(fillable, bool)
@@ -133,14 +135,13 @@ def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accept
     acc = np.flatnonzero(accepted)
     r[acc] = residuals(t[acc], p_in[acc], extent_m, conf)
     on = accepted & ~off_track(r, extent_m, conf)
+    kinds: list[str | None] = ["kept" if x else None for x in on]
+    if not conf["complete"]:
+        return kinds, p_in, q_in.copy()
     path = _Path(t, p_in, on, extent_m, conf)
-    kinds: list[str | None] = [None] * len(t)
     p_out, q_out = p_in.copy(), q_in.copy()
     for i in range(len(t)):
-        if on[i]:
-            kinds[i] = "kept"
-            continue
-        if not (accepted[i] or fillable[i]) or not np.isfinite(t[i]):
+        if on[i] or not (accepted[i] or fillable[i]) or not np.isfinite(t[i]):
             continue
         k = int(np.searchsorted(path.ts, t[i], side="left"))
         if k == 0 or k == len(path.ts) or path.ts[k] == t[i] or path.ts[k] - path.ts[k - 1] > conf["max_gap_s"]:
@@ -163,19 +164,3 @@ def complete(times: np.ndarray, positions: np.ndarray, quats: np.ndarray, accept
 def judge(times: np.ndarray, positions: np.ndarray, extent_m: float, conf: dict | None = None) -> list[str | None]:
     """Per label: None (consistent with its neighbours, or no verdict) or ``"track_inconsistent"``."""
     return [REASON if x else None for x in off_track(residuals(times, positions, extent_m, conf), extent_m, conf)]
-
-
-def judge_rows(rows: list[dict], extent_m: float, frame_interval_s: float, conf: dict | None = None) -> list[dict]:
-    """`accuracy.evaluate_teacher` rows of one scan (one client), frames captured every ``frame_interval_s``:
-    the same rows, each accepted one that fails the check turned into a rejection with its reason. Rejected
-    rows are passed through."""
-    index = [k for k, r in enumerate(rows) if r["accepted"]]
-    out = [dict(r) for r in rows]
-    if not index:
-        return out
-    times = np.array([rows[k]["frame"] * frame_interval_s for k in index])
-    verdict = judge(times, np.array([rows[k]["t"] for k in index]), extent_m, conf)
-    for k, reason in zip(index, verdict, strict=True):
-        if reason is not None:
-            out[k]["accepted"], out[k]["reason"] = False, reason
-    return out

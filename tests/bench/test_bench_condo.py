@@ -78,7 +78,7 @@ def test_with_track_the_rounds_learn_from_the_labels_the_track_completes(smoke_d
     import numpy as np
 
     from bench.condo import Bench
-    from bench.condo_labels import completed_rows
+    from bench.condo_labels import track_rows
 
     def bench(track: bool) -> Bench:
         return Bench(smoke_dataset, tmp_path, "posenet", 0, {"max_iters": CAP, "backbone": "small"}, quiet=True,
@@ -93,7 +93,7 @@ def test_with_track_the_rounds_learn_from_the_labels_the_track_completes(smoke_d
     refused.update(accepted=False, reason="too_few_inliers: 9")
     cache.write_text(json.dumps(rows))
     plain, tracked = bench(False), bench(True)
-    done = {r["frame"]: r for r in completed_rows(tracked, "gt")[scan]}
+    done = {r["frame"]: r for r in track_rows(tracked, "gt")[scan]}
     assert done[near_miss["frame"]]["track"] == "corrected" and done[refused["frame"]]["track"] == "filled"
     assert not done[near_miss["frame"]]["wrong"] and not done[refused["frame"]]["wrong"]  # back on the path
     learnt = [s.pose.t.tolist() for s in tracked.teacher_labels("gt")[scan]]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from server.teacher.track import REASON, default_conf, judge, judge_rows, residuals
+from server.teacher.track import REASON, complete, default_conf, judge, residuals
 
 EXTENT = 45.0  # m: the threshold is 0.004 x this = 0.18 m
 LIMIT = default_conf["max_residual"] * EXTENT
@@ -60,16 +60,16 @@ def test_the_verdict_does_not_depend_on_the_order_labels_are_given_in():
     assert np.allclose(residuals(t[order], p[order], EXTENT), residuals(t, p, EXTENT)[order], equal_nan=True)
 
 
-def test_rows_of_a_scan_keep_rejections_and_turn_inconsistent_acceptances_into_rejections():
+def test_reject_only_keeps_on_track_labels_and_gives_an_off_track_one_no_pose():
     t, p = _walk()
     p[12] += [0.0, 0.5, 0.0]
-    rows = [{"frame": i, "accepted": True, "reason": None, "t": p[i].tolist()} for i in range(len(t))]
-    rows[5] = {"frame": 5, "accepted": False, "reason": "too_few_inliers"}
-    out = judge_rows(rows, EXTENT, frame_interval_s=0.5)
-    assert out[12]["accepted"] is False and out[12]["reason"] == REASON
-    assert out[5] == rows[5]  # a rejection passes through, and is no neighbour
-    assert [r["accepted"] for k, r in enumerate(out) if k not in (5, 12)] == [True] * (len(t) - 2)
-    assert rows[12]["accepted"] is True  # the input rows are not changed
+    accepted = np.ones(len(t), bool)
+    accepted[5] = False  # refused by the frame gate: no neighbour, and not filled without completion
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
+    kinds, positions, _ = complete(t, p, quats, accepted, ~accepted, EXTENT, {"complete": False})
+    assert kinds[12] is None and kinds[5] is None  # the caller rejects 12; 5 stays refused
+    assert [k for i, k in enumerate(kinds) if i not in (5, 12)] == ["kept"] * (len(t) - 2)
+    assert np.allclose(positions[accepted], p[accepted])  # nothing moved
 
 
 def test_labels_whose_clock_ticks_in_whole_seconds_get_no_verdict():
@@ -102,7 +102,6 @@ def _quats(n: int) -> np.ndarray:
 
 
 def test_complete_fills_a_rejected_frame_and_corrects_an_off_track_label_from_the_path():
-    from server.teacher.track import complete
 
     t, p = _walk()
     truth, q = p.copy(), _quats(len(t))
@@ -118,7 +117,6 @@ def test_complete_fills_a_rejected_frame_and_corrects_an_off_track_label_from_th
 
 
 def test_complete_leaves_a_frame_unlabelled_when_the_path_has_a_gap_around_it_or_it_is_blank():
-    from server.teacher.track import complete
 
     t, p = _walk(40)
     accepted = np.ones(len(t), bool)
@@ -132,7 +130,6 @@ def test_complete_leaves_a_frame_unlabelled_when_the_path_has_a_gap_around_it_or
 
 
 def test_complete_fills_and_corrects_nothing_when_the_clock_ticks_in_whole_seconds():
-    from server.teacher.track import complete
 
     t, p = _walk()
     accepted = np.ones(len(t), bool)
@@ -144,7 +141,6 @@ def test_complete_fills_and_corrects_nothing_when_the_clock_ticks_in_whole_secon
 
 
 def test_complete_interpolates_rotations_given_with_either_sign():
-    from server.teacher.track import complete
 
     t, p = _walk()
     q = _quats(len(t))
