@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import uuid
 from pathlib import Path
 
 import pytest
@@ -107,3 +108,15 @@ def browser() -> str:
             pytest.fail(f"{message}; CONDO_REQUIRE_BROWSER=1 (.ci/run) does not allow skipping the browser check")
         pytest.skip(message)
     return found
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def db_url(request, tmp_path) -> str:
+    """A fresh database at head on the parametrised backend (the postgres case needs `postgres_server`)."""
+    from server.core.db import upgrade
+
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'data' / 'condo.db'}"
+        upgrade(url)
+        return url
+    return request.getfixturevalue("postgres_server").migrated_database(f"t_{uuid.uuid4().hex[:12]}")
