@@ -70,19 +70,29 @@ def _app(data_dir: Path) -> tuple[Settings, Database, TestClient]:
     return settings, db, TestClient(create_app(settings, db))
 
 
+def refused_then_stored(client: TestClient, db: Database, key: str, make_room, left=lambda: None) -> None:
+    """A keyed upload on a full disk is 507 with nothing stored (``left()`` checks the files); once
+    ``make_room()`` ran, the same request is stored whole."""
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": key}
+    jpeg = encode(".jpg", width=160, height=120)
+    assert_507(client.post(URL, content=jpeg, headers=headers))
+    left()
+    assert rows(db) == (0, 0, 0)  # no image row, no job, the key freed
+    make_room()
+    retry = client.post(URL, content=jpeg, headers=headers)
+    assert retry.status_code == 201, retry.text
+    assert rows(db) == (1, 1, 1)
+
+
 def test_blob_disk_full_is_507_and_stores_nothing(tmp_path):
     settings, db, client = _app(tmp_path / "data")
-    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "full-1"}
-    jpeg = encode(".jpg", width=160, height=120)
     with tmpfs(settings.blob_dir, "1m") as blobs, client:
         filler = fill(blobs)
-        assert_507(client.post(URL, content=jpeg, headers=headers))
-        assert files(blobs) == ["filler"]  # no temporary file, no partial blob
-        assert rows(db) == (0, 0, 0)  # no image row, no job, the key freed
-        filler.unlink()
-        retry = client.post(URL, content=jpeg, headers=headers)
-        assert retry.status_code == 201, retry.text
-        assert rows(db) == (1, 1, 1)
+
+        def only_the_filler():
+            assert files(blobs) == ["filler"]  # no temporary file, no partial blob
+
+        refused_then_stored(client, db, "full-1", filler.unlink, left=only_the_filler)
     db.dispose()
 
 
@@ -118,15 +128,8 @@ def test_a_disk_full_found_by_the_blob_sync_is_507_and_commits_nothing(tmp_path,
     def full(self):
         raise OSError(errno.ENOSPC, "No space left on device (at writeback)")
 
-    settings, db, client = _app(tmp_path / "data")
-    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "sync-1"}
-    jpeg = encode(".jpg", width=160, height=120)
+    _, db, client = _app(tmp_path / "data")
     with client:
         monkeypatch.setattr(LocalStore, "sync", full)
-        assert_507(client.post(URL, content=jpeg, headers=headers))
-        assert rows(db) == (0, 0, 0)  # no image row, no job, the key freed
-        monkeypatch.undo()
-        retry = client.post(URL, content=jpeg, headers=headers)
-        assert retry.status_code == 201, retry.text
-        assert rows(db) == (1, 1, 1)
+        refused_then_stored(client, db, "sync-1", monkeypatch.undo)
     db.dispose()
