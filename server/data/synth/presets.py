@@ -2,8 +2,9 @@
 
 Conditions mirror the ConDo paper's splits (Office Loop / Neighborhood, Table 8): training scans
 share one season; inference scans change season, time of day, exposure, weather, occluders and
-construction. Inference trajectories are offset 0.5-2 m / ±15° from training ones, except in
-``pose-change`` where lanes, direction and height differ.
+construction. Inference trajectories are offset 0.5-2 m / ±15° from training ones (the rebuilt scan keeps
+to the training lanes' span: only the world changed), except in ``pose-change`` where lanes, direction
+and height differ.
 """
 
 from __future__ import annotations
@@ -45,6 +46,16 @@ def _night(scene: str, traj: dict, frames: int = LOOP_FRAMES) -> tuple:
     """Night: no sun, sodium street lights 4.5 m above both kerbs, lit windows, sensor noise (issue 15)."""
     return (scene, _scan("inference", C(time="night", weather="clear"), traj,
                          "night, street lights, lit windows", frames))
+
+
+def _rebuilt(scene: str) -> tuple:
+    """Two corners of the block rebuilt, on a sunny spring day along a lane within the training lanes' span:
+    the scan is right except where the world changed, and there Train-only fails by metres (mean ≥ 4× median,
+    issue 14; docs/results.md, "A probe for issue 14's catastrophic condition")."""
+    return (scene, _scan("inference", C(weather="sunny", sun_elevation_deg=40, sun_azimuth_deg=150,
+                                        construction=["rebuilt_corners"]),
+                         {"lane_offset_m": 0.3, "yaw_offset_deg": -3, "start_frac": 0.008},
+                         "spring, sunny, two corners rebuilt"))
 
 
 def _heavy_snow(scene: str, traj: dict, frames: int = LOOP_FRAMES) -> tuple:
@@ -103,6 +114,7 @@ PRESETS: dict[str, dict] = {
                                   "winter, sunny afternoon, low sun, traffic, new panel")),
             _night("office-loop", {"lane_offset_m": 0.5, "yaw_offset_deg": -6, "start_frac": 0.012}),
             _heavy_snow("office-loop", {"lane_offset_m": -0.4, "yaw_offset_deg": 8, "start_frac": 0.018}),
+            _rebuilt("office-loop"),  # last: the scans before it render as they did before it was added
         ],
     },
     "neighborhood": {
@@ -128,6 +140,7 @@ PRESETS: dict[str, dict] = {
                                    "spring, cloudy rainy evening, traffic")),
             _night("neighborhood", {"lane_offset_m": 0.5, "yaw_offset_deg": -8, "start_frac": 0.012}),
             _heavy_snow("neighborhood", {"lane_offset_m": -0.6, "yaw_offset_deg": 9, "start_frac": 0.018}),
+            _rebuilt("neighborhood"),
         ],
     },
     "pose-change": {

@@ -161,7 +161,7 @@ def loop_length(hx: float, hy: float, r: float) -> float:
 def build_block(name: str, seed: int, conf: dict | None = None) -> World:
     """Outdoor city block: a rounded-rectangle road loop between an inner block of buildings
     (facing out) and an outer ring (facing in); tiled pavement, road markings, street furniture,
-    and optional construction elements (tags ``billboard``, ``scaffold_panel``, ``rebuilt_corner``)."""
+    and optional construction elements (tags ``billboard``, ``scaffold_panel``, ``rebuilt_corners``)."""
     c = {**default_conf["block"], **(conf or {})}
     rng = scene_rng(seed, name)
     hx, hy, rw, pv, rad = c["half_x"], c["half_y"], c["road_width"], c["pavement"], c["corner_radius"]
@@ -236,24 +236,27 @@ def build_block(name: str, seed: int, conf: dict | None = None) -> World:
     # construction elements (off unless a scan's conditions name them)
     planes.append(_billboard(rng, (ox - 0.25, -0.3 * hy), (ox - 0.25, 0.3 * hy), 3.0, 6.0, "billboard"))
     planes.append(_billboard(rng, (-ix - 0.2, -0.35 * iy), (-ix - 0.2, 0.35 * iy), 0.2, 5.0, "scaffold_panel"))
-    planes += _rebuilt_corner(scene_rng(seed, name, 97), ox, oy)
+    planes += _rebuilt_corners(scene_rng(seed, name, 97), ox, oy)
     return World(name, "outdoor", planes, {"type": "loop", "half_x": hx, "half_y": hy, "corner_radius": rad,
                                            "road_width": rw}, ext)
 
 
-def _rebuilt_corner(rng, ox: float, oy: float) -> list[Plane]:
-    """Construction ``rebuilt_corner``: the outer ring's north-east corner rebuilt, new buildings in front
-    of the old facades along the northern 90 % of the east side and the eastern 70 % of the north side
-    (a part of the loop changed, the rest as it was: the kind of change that makes an APR fail on some
-    frames only). Its own generator, so the other planes of the world do not change with it."""
+def _rebuilt_corners(rng, ox: float, oy: float) -> list[Plane]:
+    """Construction ``rebuilt_corners``: two opposite corners of the outer ring rebuilt, new buildings in
+    front of the old facades along the northern 90 % of the east side and the eastern 70 % of the north
+    side, and the same turned by 180° about the centre (the south-west corner). A part of the loop changed,
+    the rest as it was: the kind of change that makes an APR fail on some frames only (docs/results.md, "A
+    probe for issue 14's catastrophic condition"). Its own generator, so the world's other planes do not
+    change with it."""
     corner = (ox - 0.3, oy - 0.3)
     sides = [((ox - 0.3, 0.1 * oy), corner), (corner, (0.3 * ox, oy - 0.3))]  # left of p0->p1 faces the road
+    sides += [((-a[0], -a[1]), (-b[0], -b[1])) for a, b in sides]  # the same, point-symmetric
     planes = []
     for p0, p1 in sides:
         mid = np.add(p0, p1) / 2 + rng.uniform(-0.15, 0.15) * np.subtract(p1, p0)
         for a, b in ((p0, mid), (mid, p1)):
             planes.append(facade_plane(a, b, float(rng.uniform(10.0, 20.0)), rng, kind="construction",
-                                       tag="rebuilt_corner"))
+                                       tag="rebuilt_corners"))
     return planes
 
 
