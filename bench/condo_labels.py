@@ -78,9 +78,9 @@ def track_rows(bench, teacher: str, conf: dict | None = None) -> dict[str, list[
     from server.teacher.track import REASON, complete, fillable
     from shared.geometry import Pose
 
-    out = {}
+    out, labels = {}, bench.teacher_rows(teacher)
     for scan in bench.inference_scans():
-        rows = bench.teacher_rows(teacher)[scan.name]
+        rows = labels[scan.name]
         truth = {f.index: f.pose for f in scan.frames}
         extent = bench.dataset.scene_extent_m[scan.scene]
         kinds, positions, quats = complete(

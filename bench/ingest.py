@@ -50,6 +50,7 @@ default_conf = {
     "width": 320,  # JPEG size (what a client uploads: its camera frame, downscaled)
     "height": 240,
     "workers": 1,  # server processes of both servers (uvicorn workers sharing the port)
+    "keyed": True,  # each upload carries an Idempotency-Key, as the SDK sends (False: one writer unit fewer)
 }
 
 
@@ -109,7 +110,7 @@ class Load:
 
 
 def drive(url: str, token: str, clients: int, seconds: float, jpeg: bytes, path: str = f"/v1/scenes/{SCENE}/images",
-          stop: threading.Event | None = None, backoff_s: float = 0.05) -> Load:
+          stop: threading.Event | None = None, backoff_s: float = 0.05, keyed: bool = True) -> Load:
     """K threads posting distinct JPEGs (with Idempotency-Key and metadata, as the SDK does) until the
     deadline (or ``stop``); transport errors are counted, not raised (a killed server is expected), and
     the client waits ``backoff_s`` before its next try (as the SDK backs off), so a restarting server is
@@ -124,7 +125,7 @@ def drive(url: str, token: str, clients: int, seconds: float, jpeg: bytes, path:
             while time.monotonic() < deadline and not stop.is_set():
                 body = distinct(jpeg, next(counter))
                 headers = {"Authorization": f"Bearer {token}", "Content-Type": "image/jpeg",
-                           "Idempotency-Key": uuid.uuid4().hex, "X-Condo-Metadata": meta}
+                           "X-Condo-Metadata": meta} | ({"Idempotency-Key": uuid.uuid4().hex} if keyed else {})
                 start = time.perf_counter()
                 try:
                     r = http.post(path, content=body, headers=headers)
@@ -234,10 +235,11 @@ def run(conf: dict | None = None) -> dict:
                 wait_up(f"http://127.0.0.1:{port}", proc)
                 path = f"/v1/scenes/{SCENE}/images"
                 # warm-up, not counted: every worker process started and imported, caches filled
-                drive(f"http://127.0.0.1:{port}", token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path)
+                drive(f"http://127.0.0.1:{port}", token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path,
+                      keyed=conf["keyed"])
                 cpu0 = cpu_seconds(proc.pid)
                 results[kind] = drive(f"http://127.0.0.1:{port}", token, conf["clients"], conf["seconds"], jpeg,
-                                      path).summary()
+                                      path, keyed=conf["keyed"]).summary()
                 results[kind]["cpu_ms"] = round(1e3 * (cpu_seconds(proc.pid) - cpu0)
                                                 / max(results[kind]["acknowledged"], 1), 2)
             finally:  # SIGINT: uvicorn re-raises the signal it caught, and cProfile dumps on KeyboardInterrupt
@@ -255,12 +257,14 @@ def run(conf: dict | None = None) -> dict:
 def command(clients: int = typer.Option(default_conf["clients"], help="concurrent clients"),
             seconds: float = typer.Option(default_conf["seconds"], help="load duration per server (s)"),
             workers: int = typer.Option(default_conf["workers"], help="server processes of both servers"),
+            keyed: bool = typer.Option(True, "--keys/--no-keys", help="send an Idempotency-Key with each upload, "
+                                       "as the SDK does (--no-keys: what the key's reservation costs)"),
             as_json: bool = typer.Option(False, "--json")) -> None:
     """Uploads/s, p50/p99 of the real server vs a bare uvicorn endpoint (same load, same run), and the ratio."""
     if clients < 1 or seconds <= 0 or workers < 1:
         typer.echo("--clients and --workers must be >= 1 and --seconds > 0", err=True)
         raise typer.Exit(2)
-    results = run({"clients": clients, "seconds": seconds, "workers": workers})
+    results = run({"clients": clients, "seconds": seconds, "workers": workers, "keyed": keyed})
     if as_json:
         typer.echo(json.dumps(results, indent=2))
         return

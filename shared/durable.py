@@ -10,7 +10,7 @@ its bytes (and its name) survive a power cut:
   the registry, verified downloads in the client cache).
 * `fsync_file`, `fsync_dir`: the two primitives; `make_dirs`: ``mkdir -p`` whose new entries are durable.
 * ``atomic_write(path, data, sync=False)`` then ``group_sync(path).sync()``: durability shared by many
-  writes (the upload route's blobs, docs/input.md, "Batched blob durability"): each write is atomic
+  writes (the upload route's blobs, `server.store.blobs.put_blob`; docs/input.md, "Fourth pass"): each write is atomic
   (temporary file, rename) but not yet durable; the threads that then call `GroupSync.sync` share one
   ``syncfs`` that started after their write, one journal flush instead of two fsyncs per file.
 * `built`: whether something built once (a cache, a stage) is already there, asked under an exclusive
@@ -91,30 +91,35 @@ class GroupSync:
         self.path = path
         self._cond = threading.Condition()
         self._started = self._done = 0  # generations: a sync started / finished
-        self._errors: dict[int, BaseException] = {}
+        self._waiting: dict[int, int] = {}  # generation -> callers that wait for it
+        self._errors: dict[int, OSError] = {}  # generation -> its failure, while a caller waits for it
 
     def sync(self) -> None:
         with self._cond:
             target = self._started + 1  # one that is running now may have started before our write
-            while self._done < target:
-                if self._started == self._done:  # none running: run generation `target` ourselves
-                    self._started = target
-                    self._cond.release()
-                    try:
-                        sync_filesystem(self.path)
-                        error = None
-                    except OSError as e:
-                        error = e
-                    finally:
-                        self._cond.acquire()
-                    self._done = target
-                    if error is not None:
-                        self._errors[target] = error
-                    self._errors.pop(target - 8, None)  # a waiter has long woken by then
-                    self._cond.notify_all()
-                else:
-                    self._cond.wait()
-            if (error := self._errors.get(target)) is not None:
+            self._waiting[target] = self._waiting.get(target, 0) + 1
+            try:
+                while self._done < target:
+                    if self._started == self._done:  # none running: run generation `target` ourselves
+                        self._started = target
+                        self._cond.release()
+                        try:
+                            sync_filesystem(self.path)
+                        except OSError as e:
+                            self._errors[target] = e
+                        finally:
+                            self._cond.acquire()
+                        self._done = target
+                        self._cond.notify_all()
+                    else:
+                        self._cond.wait()
+                error = self._errors.get(target)
+            finally:
+                self._waiting[target] -= 1
+                if not self._waiting[target]:
+                    del self._waiting[target]
+                    self._errors.pop(target, None)
+            if error is not None:
                 raise error
 
 

@@ -64,6 +64,8 @@ def backup(path: Path = typer.Argument(..., help="the backup file to write (must
     """A consistent copy of the SQLite database while the server runs (SQLite's online backup API)."""
     import sqlite3
 
+    with requires("server"):
+        from server.core.db import sqlite_file
 
     settings = server_settings()
     url = settings.db_url
@@ -71,8 +73,8 @@ def backup(path: Path = typer.Argument(..., help="the backup file to write (must
         fail("condo db backup copies SQLite databases only; for PostgreSQL run\n"
              "  pg_dump --format=custom --file=BACKUP.dump \"$CONDO_DATABASE_URL\"\n"
              "(restore with pg_restore --clean --dbname=...), and back up CONDO_DATA_DIR's blobs/ and models/")
-    source = Path(url.split("///", 1)[-1])
-    if not source.is_file():
+    source = sqlite_file(url)
+    if source is None or not source.is_file():
         fail(f"no database at {source}")
     if path.exists():
         fail(f"{path} exists; give a new file name")

@@ -6,7 +6,7 @@ acknowledged survives a power cut. Transactions that read then write use ``BEGIN
 Writers of one SQLite file on one host also queue on a blocking ``flock`` (`HostWriteLock`) before BEGIN:
 SQLite's own busy handler polls with sleeps of up to 100 ms, which cost several server processes most of
 their throughput; the kernel wakes the next writer as soon as the lock is released. The flock only
-orders; SQLite's lock stays what makes a write exclusive (docs/input.md, "Several server processes").
+orders; SQLite's lock stays what makes a write exclusive (docs/input.md, "Fourth pass").
 
 PostgreSQL (READ COMMITTED) has no database-wide write lock, and `Database.write` does not pretend to take
 one: it is an ordinary transaction. Every read-modify-write therefore names the lock that makes it safe on

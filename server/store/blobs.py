@@ -35,22 +35,20 @@ def blob_relpath(sha256: str, content_type: str) -> str:
 
 
 def put_blob(store: ObjectStore | Path, data: bytes, content_type: str,
-             sha256: str | None = None, sync: bool = True) -> tuple[str, str]:
+             sha256: str | None = None) -> tuple[str, str]:
     """Store bytes durably; returns (sha256, key: the path relative to the blob directory). ``sha256``: the
     caller's hex digest of ``data`` (hashing 1 MB costs about 1 ms; the upload route already has it).
-    ``sync=False``: atomic now, durable after the store's next ``sync()`` (which the caller must await before
-    it records the blob anywhere: the upload route's group commit runs it before COMMIT). A blob already
-    there is not rewritten; it may itself be waiting for such a sync, so it is synced (``sync=True``) or left
-    to the caller's sync."""
+    The bytes are written and renamed without fsync, then the store's ``sync()`` makes them durable: on
+    `LocalStore` one syncfs shared by the concurrent callers (`shared.durable.GroupSync`), not two fsyncs
+    per blob. A blob already there is not rewritten but synced too: its writer may still be waiting for
+    that same sync."""
     store = as_store(store)
     sha = sha256 or hashlib.sha256(data).hexdigest()
     rel = blob_relpath(sha, content_type)
     info = store.stat(rel)
-    if info is not None and info.size == len(data):
-        if sync:
-            store.sync()
-        return sha, rel
-    store.put(rel, data, sync=sync)
+    if info is None or info.size != len(data):
+        store.put(rel, data, sync=False)
+    store.sync()
     return sha, rel
 
 

@@ -57,24 +57,25 @@ def held_ids(s: Session, scene: str, conf: dict | None = None, ids: list[int] | 
     from server.teacher.track import default_conf
 
     window = {**default_conf, **(conf or {})}["window_s"]
-    return _held(s, scene, _tracked(s, scene, ids), window)
+    tracked = _tracked(s, scene, ids)
+    return _held(tracked, {client: _waiting(s, scene, client) for client in tracked}, window)
 
 
-def _held(s: Session, scene: str, tracked: dict[str, list[tuple[Image, float]]], window: float) -> set[int]:
+def _held(tracked: dict[str, list[tuple[Image, float]]], waiting: dict[str, np.ndarray], window: float) -> set[int]:
     held: set[int] = set()
     for client, mine in tracked.items():
-        waiting = np.sort(_waiting(s, scene, client))
         times = np.array([t for _, t in mine])
-        held.update(im.id for (im, _), near in zip(mine, _near(times, waiting, window), strict=True) if near)
+        held.update(im.id for (im, _), near in zip(mine, _near(times, waiting[client], window), strict=True)
+                    if near)
     return held
 
 
 def _waiting(s: Session, scene: str, client: str) -> np.ndarray:
-    """Capture times of the client's uploads still with the teacher (an open label job)."""
-    return np.array([t for t in map(capture_time, s.scalars(
+    """Capture times (sorted) of the client's uploads still with the teacher (an open label job)."""
+    return np.sort(np.array([t for t in map(capture_time, s.scalars(
         select(Image).join(Job, Job.image_id == Image.id).where(
             Image.scene == scene, Image.client_id == client, Image.status == PENDING,
-            Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))) if t is not None], dtype=np.float64)
+            Job.kind == LABEL_JOB, Job.state.in_((QUEUED, LEASED))))) if t is not None], dtype=np.float64))
 
 
 def _near(times: np.ndarray, around: np.ndarray, reach: float) -> np.ndarray:
@@ -111,12 +112,13 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[i
 
     conf = {**default_conf, **(conf or {})}
     tracked = _tracked(s, scene, ids)
-    held = _held(s, scene, tracked, conf["window_s"])
+    waiting = {client: _waiting(s, scene, client) for client in tracked}
+    held = _held(tracked, waiting, conf["window_s"])
     out: dict[str, list[int]] = {"rejected": [], "held": sorted(held), "corrected": [], "filled": []}
     for client, mine in tracked.items():
         judged = [(im, t) for im, t in mine if im.id not in held]
         if judged:
-            _judge_client(s, scene, client, judged, conf, extent_m, out)
+            _judge_client(s, scene, client, judged, waiting[client], conf, extent_m, out)
     return {k: sorted(v) for k, v in out.items()}
 
 
@@ -124,8 +126,8 @@ def _positions(track: list) -> np.ndarray:
     return np.array([label.t if label.t is not None else [np.nan] * 3 for _, _, label in track], dtype=np.float64)
 
 
-def _judge_client(s: Session, scene: str, client: str, judged: list[tuple[Image, float]], conf: dict,
-                  extent_m: float, out: dict[str, list[int]]) -> None:
+def _judge_client(s: Session, scene: str, client: str, judged: list[tuple[Image, float]], waiting: np.ndarray,
+                  conf: dict, extent_m: float, out: dict[str, list[int]]) -> None:
     """`track_check` for one client: its judged labels kept, corrected or rejected, its frame-gate
     rejections near them filled (into ``out``)."""
     from server.teacher.track import REASON, complete, fillable
@@ -133,7 +135,6 @@ def _judge_client(s: Session, scene: str, client: str, judged: list[tuple[Image,
     times = np.sort(np.array([t for _, t in judged]))
     gaps = []
     if conf["complete"]:
-        waiting = np.sort(_waiting(s, scene, client))
         gaps = [g for g in _labelled(s, scene, client, (REJECTED,), accepted=False) if fillable(g[2].reason)]
         # the refused frames next to a judged label and no upload still with the teacher (which could
         # change their track pose: they wait, as held labels do)

@@ -61,3 +61,32 @@ def test_server_cpu_counts_the_process_once_and_its_live_children():
         proc.communicate("")
     assert reported >= 0.6
     assert abs(measured - reported) < 0.15 * reported
+
+
+def test_no_keys_uploads_carry_no_idempotency_key(tmp_path):
+    """`--no-keys` measures uploads without the key's reservation: the server stores the images and holds
+    no key for them."""
+    from sqlalchemy import func, select
+
+    from bench.ingest import base_jpeg, drive, prepare_data_dir, start, wait_up
+    from condo.demo.services import free_port
+    from server.core.config import Settings
+    from server.core.db import Database
+    from server.store.tables import IdempotencyKey, Image
+
+    data_dir = tmp_path / "data"
+    prepare_data_dir(data_dir)
+    port, token = free_port(), "bench-client-test"
+    proc = start("real", data_dir, port, token)
+    try:
+        wait_up(f"http://127.0.0.1:{port}", proc)
+        load = drive(f"http://127.0.0.1:{port}", token, 2, 0.5, base_jpeg(64, 48), keyed=False)
+    finally:
+        proc.terminate()
+        proc.wait(60)
+    assert load.acknowledged > 0 and load.errors == {}
+    db = Database(Settings(data_dir=data_dir, _env_file=None).db_url)
+    with db.session() as s:
+        assert s.scalar(select(func.count()).select_from(Image)) == load.acknowledged
+        assert s.scalar(select(func.count()).select_from(IdempotencyKey)) == 0
+    db.dispose()

@@ -144,9 +144,7 @@ def _check_and_write_blob(settings: Settings, data: bytes, info: imagecheck.Imag
     except imagecheck.InvalidImage as e:
         raise ApiError(422, e.error, str(e)) from e
     try:
-        store = blob_store(settings)
-        _, rel = put_blob(store, data, info.content_type, sha256=sha, sync=False)
-        store.sync()  # also when the blob was there: its writer may still be waiting for this sync
+        _, rel = put_blob(blob_store(settings), data, info.content_type, sha256=sha)
     except OSError as e:
         if is_disk_full(e):
             raise _storage_full(e) from e
