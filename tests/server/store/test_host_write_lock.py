@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 from sqlalchemy import text
@@ -48,25 +49,32 @@ def test_reads_do_not_take_the_host_lock(tmp_path):
     db.dispose()
 
 
-def test_threads_of_one_process_take_turns_and_every_write_lands(tmp_path):
-    db = Database(f"sqlite:///{tmp_path / 'condo.db'}")
+def test_a_thread_waits_for_another_threads_write_on_the_lock_not_in_sqlites_busy_handler(tmp_path):
+    """With a 50 ms busy timeout, a second writer that met SQLite's lock would fail with "database is
+    locked" while the first holds its transaction for 1 s; queued on the host lock it waits and lands."""
+    db = Database(f"sqlite:///{tmp_path / 'condo.db'}", {"busy_timeout_ms": 50})
     with db.write() as s:
-        s.execute(text("CREATE TABLE counter (n INTEGER)"))
-        s.execute(text("INSERT INTO counter VALUES (0)"))
+        s.execute(text("CREATE TABLE t (who TEXT)"))
+    second_tries, errors = threading.Event(), []
 
-    def bump():
-        for _ in range(25):
-            with db.write() as s:  # read-modify-write: a lost update would show in the total
-                n = s.execute(text("SELECT n FROM counter")).scalar()
-                s.execute(text("UPDATE counter SET n = :n"), {"n": n + 1})
+    def second():
+        second_tries.set()
+        try:
+            with db.write() as s:
+                s.execute(text("INSERT INTO t VALUES ('second')"))
+        except Exception as e:  # without the host lock: OperationalError, database is locked
+            errors.append(e)
 
-    threads = [threading.Thread(target=bump) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    with db.write() as s:
+        s.execute(text("INSERT INTO t VALUES ('first')"))
+        thread = threading.Thread(target=second)
+        thread.start()
+        second_tries.wait(5)
+        time.sleep(1.0)  # hold the write lock 20x the busy timeout while the other thread tries
+    thread.join(10)
+    assert errors == []
     with db.session() as s:
-        assert s.execute(text("SELECT n FROM counter")).scalar() == 100
+        assert s.execute(text("SELECT who FROM t ORDER BY rowid")).scalars().all() == ["first", "second"]
     db.dispose()
 
 
