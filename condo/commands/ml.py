@@ -86,12 +86,17 @@ def evaluate(
     ckpt_dir: Path = typer.Argument(..., help="checkpoint directory"),
     data_dir: Path = typer.Argument(..., help="dataset"),
     seed: int = typer.Option(None, help="the held-out protocol's seed (default: the checkpoint's split_seed)"),
+    frames: str = typer.Option("heldout", help="heldout | all: every frame of each scan, the whole condition "
+                               "(only for scans the model never trained on: Train-only on inference scans)"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Held-out error per scan and pooled over training and over inference scans."""
     with requires("server"):
-        from server.training.evaluate import evaluate_dataset
+        from server.training.evaluate import FRAMES, evaluate_dataset
         from shared.checkpoint import CheckpointError, load_checkpoint
+
+    if frames not in FRAMES:
+        fail(f"--frames {frames!r}: choose from {', '.join(FRAMES)}")
 
     try:
         model, manifest = load_checkpoint(ckpt_dir)
@@ -99,13 +104,14 @@ def evaluate(
         fail(str(e))
     dataset = load_dataset_or_fail(data_dir)
     split_seed = manifest.get("split_seed", 0) if seed is None else seed
-    result = evaluate_dataset(model, dataset, manifest["preprocess"], split_seed=split_seed)
+    result = evaluate_dataset(model, dataset, manifest["preprocess"], split_seed=split_seed, frames=frames)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
     rows = {f"{n} ({s['role']})": s for n, s in result["scans"].items()}
     rows.update({"training scans": result["train"], "inference scans": result["inference"]})
-    console.print(error_table(f"held-out error of {ckpt_dir}", rows))
+    what = "held-out error" if frames == "heldout" else "error over all frames"
+    console.print(error_table(f"{what} of {ckpt_dir}", rows))
 
 
 def register(app: typer.Typer) -> None:

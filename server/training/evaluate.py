@@ -51,12 +51,22 @@ def evaluate_model(model: APR, frames: list[Frame], preprocess_conf: dict[str, A
     return summarize(position_error(t, true_t), rotation_error_deg(q, true_q))
 
 
+FRAMES = ("heldout", "all")
+
+
 def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, Any], split_seed: int = 0,
-                     cache: ImageCache | None = None, scenes: list[str] | None = None) -> dict[str, Any]:
+                     cache: ImageCache | None = None, scenes: list[str] | None = None,
+                     frames: str = "heldout") -> dict[str, Any]:
     """The paper's table: held-out error per scan, pooled over training scans and over inference scans.
 
     Only scans of scenes the model knows are evaluated (a one-head model stands for its dataset's scene).
+    ``frames="all"``: every frame of each scan instead of its held-out ones, the whole condition, for a
+    model that never trained on those scans (Train-only on the inference scans: its training frames make
+    the training scans' figures meaningless, and any model that learnt from an inference scan has seen
+    its learnable frames).
     """
+    if frames not in FRAMES:
+        raise ValueError(f"frames={frames!r}: choose from {FRAMES}")
     cache = cache or ImageCache(preprocess_conf)
     known = scenes or [s for s in dataset.scenes if s in model.scenes] or dataset.scenes
     per_scan, pooled = {}, {"train": ([], []), "inference": ([], [])}
@@ -64,14 +74,14 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
     for scan in dataset.scans:
         if scan.scene not in known:
             continue
-        held = parts.heldout_of(scan.name)
+        held = parts.heldout_of(scan.name) if frames == "heldout" else scan.frames
         t, q = predict(model, held, preprocess_conf, cache=cache)
         pe = position_error(t, np.stack([f.pose.t for f in held]))
         re = rotation_error_deg(q, np.stack([f.pose.q for f in held]))
         per_scan[scan.name] = {**summarize(pe, re), "role": scan.role, "scene": scan.scene}
         pooled[scan.role][0].append(pe)
         pooled[scan.role][1].append(re)
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"frames": frames}
     for role, (pes, res) in pooled.items():
         joined = [np.concatenate(x) if x else np.zeros(0) for x in (pes, res)]
         out[role] = summarize(*joined)

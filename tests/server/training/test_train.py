@@ -53,7 +53,26 @@ def test_onnx_export_matches_torch(smoke_dataset, smoke_checkpoint):
 def test_evaluation_reports_training_and_inference_scans_separately(smoke_dataset, smoke_checkpoint):
     model, manifest = load_checkpoint(smoke_checkpoint)
     result = evaluate_dataset(model, load_dataset(smoke_dataset), manifest["preprocess"])
-    assert set(result) == {"train", "inference", "scans"}
+    assert set(result) == {"frames", "train", "inference", "scans"} and result["frames"] == "heldout"
     assert {s["role"] for s in result["scans"].values()} == {"train", "inference"}
     for key in ("median_m", "median_deg", "mean_m", "mean_deg"):
         assert np.isfinite(result["train"][key]) and np.isfinite(result["inference"][key])
+
+
+def test_evaluation_over_all_frames_counts_every_frame_of_each_scan(smoke_dataset, smoke_checkpoint):
+    model, manifest = load_checkpoint(smoke_checkpoint)
+    dataset = load_dataset(smoke_dataset)
+    held = evaluate_dataset(model, dataset, manifest["preprocess"])
+    every = evaluate_dataset(model, dataset, manifest["preprocess"], frames="all")
+    assert every["frames"] == "all"
+    for scan in dataset.scans:
+        assert every["scans"][scan.name]["n"] == len(scan.frames) > held["scans"][scan.name]["n"]
+
+
+def test_eval_refuses_an_unknown_frame_set_before_loading_anything(tmp_path):
+    from typer.testing import CliRunner
+
+    from condo.cli import app
+
+    result = CliRunner().invoke(app, ["eval", str(tmp_path / "no-ckpt"), str(tmp_path), "--frames", "some"])
+    assert result.exit_code == 2 and "--frames 'some'" in result.output
