@@ -58,7 +58,7 @@ def held_ids(s: Session, scene: str, conf: dict | None = None, ids: list[int] | 
 
     window = {**default_conf, **(conf or {})}["window_s"]
     tracked = _tracked(s, scene, ids)
-    return _held(tracked, {client: _waiting(s, scene, client) for client in tracked}, window)
+    return _held(tracked, _waiting_of(s, scene, tracked), window)
 
 
 def _held(tracked: dict[str, list[tuple[Image, float]]], waiting: dict[str, np.ndarray], window: float) -> set[int]:
@@ -68,6 +68,11 @@ def _held(tracked: dict[str, list[tuple[Image, float]]], waiting: dict[str, np.n
         held.update(im.id for (im, _), near in zip(mine, _near(times, waiting[client], window), strict=True)
                     if near)
     return held
+
+
+def _waiting_of(s: Session, scene: str, tracked: dict[str, list]) -> dict[str, np.ndarray]:
+    """`_waiting` of every tracked client, read once per check."""
+    return {client: _waiting(s, scene, client) for client in tracked}
 
 
 def _waiting(s: Session, scene: str, client: str) -> np.ndarray:
@@ -112,7 +117,7 @@ def track_check(s: Session, scene: str, conf: dict, extent_m: float, ids: list[i
 
     conf = {**default_conf, **(conf or {})}
     tracked = _tracked(s, scene, ids)
-    waiting = {client: _waiting(s, scene, client) for client in tracked}
+    waiting = _waiting_of(s, scene, tracked)
     held = _held(tracked, waiting, conf["window_s"])
     out: dict[str, list[int]] = {"rejected": [], "held": sorted(held), "corrected": [], "filled": []}
     for client, mine in tracked.items():

@@ -13,6 +13,8 @@ from shared.geometry import position_error, rotation_error_deg
 from shared.models.apr import APR, normalize_quaternion
 from shared.preprocess import normalize
 
+FRAMES = ("heldout", "all")  # which frames of a scan `evaluate_dataset` reports: its held-out ones, or every one
+
 
 def summarize(pos_err: np.ndarray, rot_err: np.ndarray) -> dict[str, float]:
     if len(pos_err) == 0:
@@ -51,9 +53,6 @@ def evaluate_model(model: APR, frames: list[Frame], preprocess_conf: dict[str, A
     return summarize(position_error(t, true_t), rotation_error_deg(q, true_q))
 
 
-FRAMES = ("heldout", "all")
-
-
 def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, Any], split_seed: int = 0,
                      cache: ImageCache | None = None, scenes: list[str] | None = None,
                      frames: str = "heldout") -> dict[str, Any]:
@@ -74,10 +73,10 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
     for scan in dataset.scans:
         if scan.scene not in known:
             continue
-        held = parts.heldout_of(scan.name) if frames == "heldout" else scan.frames
-        t, q = predict(model, held, preprocess_conf, cache=cache)
-        pe = position_error(t, np.stack([f.pose.t for f in held]))
-        re = rotation_error_deg(q, np.stack([f.pose.q for f in held]))
+        chosen = parts.heldout_of(scan.name) if frames == "heldout" else scan.frames
+        t, q = predict(model, chosen, preprocess_conf, cache=cache)
+        pe = position_error(t, np.stack([f.pose.t for f in chosen]))
+        re = rotation_error_deg(q, np.stack([f.pose.q for f in chosen]))
         per_scan[scan.name] = {**summarize(pe, re), "role": scan.role, "scene": scan.scene}
         pooled[scan.role][0].append(pe)
         pooled[scan.role][1].append(re)
