@@ -3,8 +3,8 @@
 1. Record: every (every n-th) query of every inference condition through the teacher with the gate wide open,
    keeping the evidence the gate reads (inliers, inlier ratio, PnP position std, reprojection p90, candidate
    spread) and the ground-truth error; one JSON file per condition (and one for the negatives) under
-   ``DATA/teacher-calibration/``, so refits are instant. A file is reused only for the same map, resolution
-   and frames.
+   ``DATA/teacher-calibration/``, so refits are instant. A file is reused only for the same map, resolution,
+   frames and query conf (the defaults included).
 2. Leave one condition out: for each condition C, `label_quality.fit` on the other conditions plus the
    negatives, then C's accepted / wrong-accepted with those thresholds.
 3. Precision / recall per condition of one score swept alone (each evidence in turn), and its figure.
@@ -21,7 +21,8 @@ import numpy as np
 from server.teacher import label_quality
 from server.teacher.label_quality import Evidence, Sample
 
-CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 2}  # 2: rows carry refine_position_std_m
+# 2: rows carry refine_position_std_m; 3: the header carries the whole query conf (defaults included)
+CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 3}
 # Wide open, but with the candidate-spread check on (never failing) so that the spread is computed.
 RECORD_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
                "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_candidate_spread_m": 1e9,
@@ -74,11 +75,13 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
     """Open-gate rows per condition ({condition: rows}) and for the negatives, from the cache when it fits
     (``conf``: hloc query overrides, part of the cache header)."""
     from bench.teacher_measure import measure, measure_negatives, negative_images
+    from server.teacher import hloc
 
     conf = dict(conf or {})
-    base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "gate": RECORD_GATE}
-    if conf:
-        base["conf"] = conf
+    # The effective conf, defaults included (as JSON reads it back): a changed default measures again.
+    query = json.loads(json.dumps({k: v for k, v in hloc.merge_conf(conf).items() if k != "gate"}))
+    base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "gate": RECORD_GATE,
+            "query": query}
     by_condition = {}
     for scan in scans:
         frames = scan.frames[start::every]

@@ -94,6 +94,20 @@ def test_a_second_run_reads_the_cache_and_a_refresh_repeats_the_evidence(report,
     assert refreshed["leave_one_condition_out"] == report["leave_one_condition_out"]
 
 
+def test_a_changed_default_of_the_query_conf_measures_again(smoke_dir, smoke_map, tmp_path, monkeypatch):
+    from server.teacher import hloc
+
+    cache = tmp_path / "cache"
+    calibrate(smoke_dir, smoke_map, cache)
+    before = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")}
+    monkeypatch.setitem(hloc.default_conf, "retrieval_top_k", hloc.default_conf["retrieval_top_k"] + 1)
+    calibrate(smoke_dir, smoke_map, cache)
+    after = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")}
+    assert set(after) == set(before) and all(after[n] != before[n] for n in before)
+    header = json.loads(next(cache.glob("*.json")).read_text())["header"]
+    assert header["query"]["retrieval_top_k"] == hloc.default_conf["retrieval_top_k"]
+
+
 def test_a_night_frame_is_labelled_right_by_the_default_teacher_and_rejected_by_no_check(smoke_map, smoke):
     night = next(s for s in smoke.by_role("inference") if s.conditions["time"] == "night")
     teacher = load_teacher("hloc", map_path=smoke_map)
