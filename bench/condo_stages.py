@@ -173,7 +173,8 @@ class Bench:
         out = {}
         for scan in self.inference_scans():
             frames = {f.index: f for f in scan.frames}
-            out[scan.name] = [Sample(frames[r["frame"]].image_path, Pose(r["t"], r["q"]), scan.scene, "teacher")
+            out[scan.name] = [Sample(frames[r["frame"]].image_path, Pose(r["t"], r["q"]), scan.scene, "teacher",
+                                      scan.name)
                               for r in raw[scan.name] if r["accepted"]]
         return out
 

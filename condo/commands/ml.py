@@ -86,8 +86,9 @@ def evaluate(
     ckpt_dir: Path = typer.Argument(..., help="checkpoint directory"),
     data_dir: Path = typer.Argument(..., help="dataset"),
     seed: int = typer.Option(None, help="the held-out protocol's seed (default: the checkpoint's split_seed)"),
-    frames: str = typer.Option("heldout", help="heldout | all: every frame of each scan, the whole condition "
-                               "(only for scans the model never trained on: Train-only on inference scans)"),
+    frames: str = typer.Option("heldout", help="heldout | all: every frame of each scan, the whole condition, "
+                               "for the scans the model never trained on (its manifest's trained_scans are "
+                               "left out)"),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Held-out error per scan and pooled over training and over inference scans."""
@@ -104,7 +105,13 @@ def evaluate(
         fail(str(e))
     dataset = load_dataset_or_fail(data_dir)
     split_seed = manifest.get("split_seed", 0) if seed is None else seed
-    result = evaluate_dataset(model, dataset, manifest["preprocess"], split_seed=split_seed, frames=frames)
+    trained = manifest.get("trained_scans") if frames == "all" else []
+    if trained is None:
+        fail(f"--frames all: {ckpt_dir}'s manifest does not record the scans it trained on (trained_scans: a "
+             "model from before they were recorded, or a round of one); every frame of such a scan is not "
+             "unseen, so only --frames heldout is meaningful for it")
+    result = evaluate_dataset(model, dataset, manifest["preprocess"], split_seed=split_seed, frames=frames,
+                              exclude_scans=trained)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
         return
@@ -112,6 +119,8 @@ def evaluate(
     rows.update({"training scans": result["train"], "inference scans": result["inference"]})
     what = "held-out error" if frames == "heldout" else "error over all frames"
     console.print(error_table(f"{what} of {ckpt_dir}", rows))
+    if result.get("excluded"):
+        console.print(f"left out (the model trained on them): {', '.join(result['excluded'])}")
 
 
 def register(app: typer.Typer) -> None:

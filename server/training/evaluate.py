@@ -55,14 +55,15 @@ def evaluate_model(model: APR, frames: list[Frame], preprocess_conf: dict[str, A
 
 def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, Any], split_seed: int = 0,
                      cache: ImageCache | None = None, scenes: list[str] | None = None,
-                     frames: str = "heldout") -> dict[str, Any]:
+                     frames: str = "heldout", exclude_scans: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
     """The paper's table: held-out error per scan, pooled over training scans and over inference scans.
 
     Only scans of scenes the model knows are evaluated (a one-head model stands for its dataset's scene).
     ``frames="all"``: every frame of each scan instead of its held-out ones, the whole condition, for a
     model that never trained on those scans (Train-only on the inference scans: its training frames make
     the training scans' figures meaningless, and any model that learnt from an inference scan has seen
-    its learnable frames).
+    its learnable frames). ``exclude_scans`` (the manifest's ``trained_scans`` there, `condo eval`) are left
+    out and listed under ``excluded``.
     """
     if frames not in FRAMES:
         raise ValueError(f"frames={frames!r}: choose from {FRAMES}")
@@ -71,7 +72,7 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
     per_scan, pooled = {}, {"train": ([], []), "inference": ([], [])}
     parts = split(dataset, known, split_seed)
     for scan in dataset.scans:
-        if scan.scene not in known:
+        if scan.scene not in known or scan.name in exclude_scans:
             continue
         chosen = parts.heldout_of(scan.name) if frames == "heldout" else scan.frames
         t, q = predict(model, chosen, preprocess_conf, cache=cache)
@@ -85,4 +86,6 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
         joined = [np.concatenate(x) if x else np.zeros(0) for x in (pes, res)]
         out[role] = summarize(*joined)
     out["scans"] = per_scan
+    if exclude_scans:
+        out["excluded"] = sorted(s.name for s in dataset.scans if s.name in exclude_scans)
     return out

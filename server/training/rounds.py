@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from server.training import distributed
-from server.training.samples import Sample
+from server.training.samples import Sample, trained_scans
 from server.training.train import merge_conf, position_normalization
 from server.training.trainer import Trainer, lr_at, set_threads
 from shared.checkpoint import load_checkpoint, read_manifest, save_checkpoint
@@ -125,6 +125,7 @@ def run_round(ckpt_dir: Path, labelled: list[Sample], pool: list[Sample], num_ne
                "loss_last": float(np.mean(losses[-20:])) if losses else None,
                "seconds": round(time.time() - started, 1), "new_scenes": new_scenes, "processes": world},
         train_conf={k: v for k, v in train_conf.items() if k != "preprocess"},
+        trained_scans=trained_scans(data, parent),
         **{"split_seed": parent.get("split_seed", 0), **manifest_fields},  # the split S and validation came from
     )
     trainer.save_state(tmp)

@@ -21,10 +21,20 @@ class Sample:
     pose: Pose
     scene: str
     source: Literal["gt", "teacher"] = "gt"
+    scan: str | None = None  # the dataset scan the image is a frame of; None for an upload
 
 
 def samples_from_frames(frames: list[Frame], source: Literal["gt", "teacher"] = "gt") -> list[Sample]:
-    return [Sample(f.image_path, f.pose, f.scene, source) for f in frames]
+    return [Sample(f.image_path, f.pose, f.scene, source, f.scan) for f in frames]
+
+
+def trained_scans(samples: list[Sample], parent: dict | None = None) -> list[str] | None:
+    """The manifest's ``trained_scans``: every dataset scan a model has learnt a frame of, its parent's included
+    (None when the parent's manifest does not record them: then nobody knows). `condo eval --frames all`
+    leaves these scans out: their frames are not unseen."""
+    if parent is not None and parent.get("trained_scans") is None:
+        return None
+    return sorted({*(parent or {}).get("trained_scans", []), *(s.scan for s in samples if s.scan is not None)})
 
 
 def read_image(path: Path) -> np.ndarray:

@@ -19,7 +19,7 @@ import numpy as np
 from server.data.scans import Dataset, split
 from server.training import MAX_ITERS
 from server.training.evaluate import evaluate_model
-from server.training.samples import ImageCache, Sample, samples_from_frames
+from server.training.samples import ImageCache, Sample, samples_from_frames, trained_scans
 from server.training.trainer import Trainer, lr_at, set_threads
 from shared.checkpoint import save_checkpoint
 from shared.models.apr import build_model
@@ -137,6 +137,7 @@ def train_samples(samples: list[Sample], validation: list, out_dir: Path, conf: 
         train_seconds=round(time.time() - started, 1),
         train_conf={k: v for k, v in conf.items() if k != "preprocess"},
         split_seed=conf["split_seed"],
+        trained_scans=trained_scans(samples),
         **manifest_fields,
     )
     trainer.save_state(out_dir)

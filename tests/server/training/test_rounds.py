@@ -1,5 +1,6 @@
 import math
 import shutil
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -8,7 +9,7 @@ from scipy import stats
 from server.data.scans import load_dataset, split
 from server.training.evaluate import evaluate_model
 from server.training.rounds import round_iterations, run_round, uniform_batches
-from server.training.samples import samples_from_frames
+from server.training.samples import Sample, samples_from_frames, trained_scans
 from shared.checkpoint import load_checkpoint, read_manifest
 from shared.models.apr import build_model
 
@@ -41,6 +42,26 @@ def test_round_runs_the_budgeted_iterations_and_records_its_parent(smoke_dataset
     assert manifest["parent_sha256"] == parent["weights_sha256"]
     assert manifest["budget_b"] == parent["budget_b"]
     assert not (tmp_path / "v2.partial").exists()
+
+
+def test_a_round_adds_the_scans_of_its_samples_to_its_parents_trained_scans(smoke_dataset, smoke_checkpoint,
+                                                                            tmp_path):
+    dataset = load_dataset(smoke_dataset)
+    parts = split(dataset)
+    inference = dataset.by_role("inference")[0]
+    pool = samples_from_frames(parts.revealed_of(inference.name), source="teacher")[:4]
+    upload = Sample(pool[0].image_path, pool[0].pose, pool[0].scene, "teacher")  # an upload: no scan
+    run_round(smoke_checkpoint, samples_from_frames(parts.train), [*pool, upload], num_new=1,
+              out_dir=tmp_path / "v2", conf={"onnx": False})
+    parent = read_manifest(smoke_checkpoint)["trained_scans"]
+    assert read_manifest(tmp_path / "v2")["trained_scans"] == sorted({*parent, inference.name})
+
+
+def test_trained_scans_are_unknown_below_a_parent_that_does_not_record_them():
+    frame = Sample(Path("seq-04/frame-000000.color.png"), None, "block", "teacher", "seq-04")
+    assert trained_scans([frame]) == ["seq-04"]
+    assert trained_scans([frame], {"trained_scans": ["seq-01"]}) == ["seq-01", "seq-04"]
+    assert trained_scans([frame], {"weights_sha256": "..."}) is None  # a manifest from before the field
 
 
 def test_a_round_with_ground_truth_labels_lowers_the_error_on_the_revealed_scan(smoke_dataset, smoke_checkpoint,

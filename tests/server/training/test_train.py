@@ -1,3 +1,6 @@
+import json
+import shutil
+
 import numpy as np
 import onnxruntime as ort
 import torch
@@ -67,6 +70,44 @@ def test_evaluation_over_all_frames_counts_every_frame_of_each_scan(smoke_datase
     assert every["frames"] == "all"
     for scan in dataset.scans:
         assert every["scans"][scan.name]["n"] == len(scan.frames) > held["scans"][scan.name]["n"]
+
+
+def test_a_model_records_the_scans_it_trained_on(smoke_dataset, smoke_checkpoint):
+    dataset = load_dataset(smoke_dataset)
+    first = dataset.scenes[0]
+    assert read_manifest(smoke_checkpoint)["trained_scans"] == sorted(
+        s.name for s in dataset.by_role("train") if s.scene == first)
+
+
+def test_eval_over_all_frames_leaves_out_the_scans_the_model_trained_on(smoke_dataset, smoke_checkpoint):
+    from typer.testing import CliRunner
+
+    from condo.cli import app
+
+    result = CliRunner().invoke(app, ["eval", str(smoke_checkpoint), str(smoke_dataset), "--frames", "all",
+                                      "--json"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    dataset = load_dataset(smoke_dataset)
+    trained = read_manifest(smoke_checkpoint)["trained_scans"]
+    assert out["excluded"] == trained and not set(out["scans"]) & set(trained)
+    unseen = [s for s in dataset.scans if s.scene == dataset.scenes[0] and s.name not in trained]
+    assert unseen and {s.name: out["scans"][s.name]["n"] for s in unseen} == {s.name: len(s.frames) for s in unseen}
+
+
+def test_eval_over_all_frames_refuses_a_model_that_does_not_record_its_scans(smoke_checkpoint, smoke_dataset,
+                                                                             tmp_path):
+    from typer.testing import CliRunner
+
+    from condo.cli import app
+
+    old = tmp_path / "old"
+    shutil.copytree(smoke_checkpoint, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    del manifest["trained_scans"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    result = CliRunner().invoke(app, ["eval", str(old), str(smoke_dataset), "--frames", "all"])
+    assert result.exit_code == 2 and "does not record the scans it trained on" in result.output
 
 
 def test_eval_refuses_an_unknown_frame_set_before_loading_anything(tmp_path):
