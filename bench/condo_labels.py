@@ -13,6 +13,42 @@ from shared.durable import built
 NOISY_GT = {"sigma_m": 0.3, "sigma_deg": 1.5}  # per axis; about 0.5 m and 2.6° off, many times hloc's error
 
 
+def teacher_conf(teacher: str) -> dict:
+    """The bench's overrides of a teacher's own conf (`load_teacher`)."""
+    return {"allow_ground_truth": True, **(NOISY_GT if teacher == "noisy-gt" else {})} if "gt" in teacher else {}
+
+
+def teacher_record(bench, teacher: str) -> dict:
+    """What a teacher's labels depend on besides the dataset and the frames, per scene: its effective conf,
+    defaults included, and a map teacher's map build conf (as stored in its map), as JSON reads them back."""
+    from server.teacher.teachers import MAP_TEACHERS, load_teacher
+
+    record = {}
+    for scene in bench.scenes():
+        map_path = bench.map_path(scene) if teacher in MAP_TEACHERS else None
+        model = load_teacher(teacher, map_path=map_path, dataset=bench.dataset, conf=teacher_conf(teacher))
+        record[scene] = {"conf": getattr(model, "conf", {}), "map": getattr(getattr(model, "map", None), "conf", None)}
+    return json.loads(json.dumps({"teacher": teacher, "scenes": record}, default=str))
+
+
+def claim_labels(bench, teacher: str, cache: Path) -> None:
+    """Labels cached at ``cache`` were made by the teacher as it is configured now: the first command to use
+    them records `teacher_record` beside them (``….teacher.json``; labels from before this record adopt the
+    teacher they are used with next); a later command whose teacher conf differs (a changed default, e.g.
+    `server.teacher.hloc.default_conf`) exits 2 instead of learning from labels another teacher made."""
+    from condo.errors import fail
+    from shared.durable import atomic_write
+
+    record, now = cache.with_suffix(".teacher.json"), teacher_record(bench, teacher)
+    with built(record) as done:
+        if not done:
+            atomic_write(record, json.dumps(now, indent=1).encode())
+            return
+    if json.loads(record.read_text()) != now:
+        fail(f"{cache} holds labels of another teacher conf than today's (recorded in {record.name}); remove "
+             f"{cache.parent} or pass another --work")
+
+
 def label(bench, teacher: str, cache: Path) -> None:
     """Label every inference scan's learnable frames of ``bench`` (a `Bench`) with ``teacher`` (its map
     built first) into ``cache``."""
@@ -23,9 +59,6 @@ def label(bench, teacher: str, cache: Path) -> None:
     key = bench.teacher_key(teacher)
     rows: dict[str, list] = {}
     for scene in bench.scenes():
-        teacher_conf = {"allow_ground_truth": True} if "gt" in teacher else {}
-        if teacher == "noisy-gt":
-            teacher_conf.update(NOISY_GT)
         map_path = None
         if teacher in MAP_TEACHERS:
             map_path = bench.map_path(scene)
@@ -34,7 +67,7 @@ def label(bench, teacher: str, cache: Path) -> None:
                     with progress_bar(f"map {scene}", None, not bench.quiet) as update, bench.timer("map"):
                         build_map(bench.dataset, map_path, scene, {"features": bench.teacher_features},
                                   progress=update, split_seed=bench.seed)
-        model = load_teacher(teacher, map_path=map_path, dataset=bench.dataset, conf=teacher_conf)
+        model = load_teacher(teacher, map_path=map_path, dataset=bench.dataset, conf=teacher_conf(teacher))
         for scan in [s for s in bench.inference_scans() if s.scene == scene]:
             learn = bench.split.revealed_of(scan.name)
             with progress_bar(f"label {scan.name} ({key})", len(learn), not bench.quiet) as update:

@@ -386,3 +386,20 @@ def test_the_condo_stage_alone_reports_each_rounds_errors_as_the_full_table_does
     out = CliRunner().invoke(app, stage_args)  # every round from the cache
     assert out.exit_code == 0, out.output
     assert json.loads(out.stdout)["rounds"] == result["rounds"]
+
+
+def test_labels_made_by_another_teacher_conf_are_refused_not_reused(smoke_dataset, tmp_path, monkeypatch):
+    from server.teacher.teachers import NoisyGroundTruthTeacher
+
+    args = ["bench", "condo", "--data", str(smoke_dataset), "--teacher", "noisy-gt", "--max-iters", str(CAP),
+            "--batch-size", str(BATCH), "--work", str(tmp_path), "--stage", "labels", "--json"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    [record] = tmp_path.rglob("labels-noisy-gt.teacher.json")
+    assert json.loads(record.read_text())["teacher"] == "noisy-gt"
+    assert CliRunner().invoke(app, args).exit_code == 0  # the same teacher again: its labels are reused
+    monkeypatch.setitem(NoisyGroundTruthTeacher.default_conf, "seed", 1)  # as a changed default would
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "another teacher conf" in again.output
+    record.unlink()  # labels from before the record adopt the teacher they are used with next
+    assert CliRunner().invoke(app, args).exit_code == 0 and record.is_file()
