@@ -19,34 +19,48 @@ def teacher_conf(teacher: str) -> dict:
 
 
 def teacher_record(bench, teacher: str) -> dict:
-    """What a teacher's labels depend on besides the dataset and the frames, per scene: its effective conf,
-    defaults included, and a map teacher's map build conf (as stored in its map), as JSON reads them back."""
-    from server.teacher.teachers import MAP_TEACHERS, load_teacher
+    """What a teacher's labels depend on besides the dataset and the frames, per scene of ``bench``: the
+    teacher's effective conf, defaults included, and a map teacher's map build conf (read from the map's
+    header, None while there is no map), as JSON reads them back."""
+    from server.teacher.scenemap import read_header
+    from server.teacher.teachers import MAP_TEACHERS, effective_conf
 
-    record = {}
-    for scene in bench.scenes():
-        map_path = bench.map_path(scene) if teacher in MAP_TEACHERS else None
-        model = load_teacher(teacher, map_path=map_path, dataset=bench.dataset, conf=teacher_conf(teacher))
-        record[scene] = {"conf": getattr(model, "conf", {}), "map": getattr(getattr(model, "map", None), "conf", None)}
-    return json.loads(json.dumps({"teacher": teacher, "scenes": record}, default=str))
+    def map_conf(scene: str):
+        path = bench.map_path(scene)
+        if teacher not in MAP_TEACHERS or not path.is_file():
+            return None
+        header = read_header(path)
+        return {"conf": header.get("conf"), "refine": (header.get("refine") or {}).get("conf")}
+
+    return json.loads(json.dumps({scene: {"conf": effective_conf(teacher, teacher_conf(teacher)),
+                                          "map": map_conf(scene)} for scene in bench.scenes()}))
 
 
-def claim_labels(bench, teacher: str, cache: Path) -> None:
-    """Labels cached at ``cache`` were made by the teacher as it is configured now: the first command to use
-    them records `teacher_record` beside them (``….teacher.json``; labels from before this record adopt the
-    teacher they are used with next); a later command whose teacher conf differs (a changed default, e.g.
-    `server.teacher.hloc.default_conf`) exits 2 instead of learning from labels another teacher made."""
+def claim_labels(bench, teacher: str, cache: Path, fresh: bool) -> None:
+    """Labels cached at ``cache`` were made by the teacher as it is configured now. Their teacher is recorded
+    beside them (``….teacher.json``, per scene) when they are made (``fresh``), or the first time they are
+    used after (labels from before this record adopt the teacher they are used with next, and a scene not yet
+    recorded is added); a later command whose teacher conf, or map conf, differs for one of its scenes (a
+    changed default, e.g. `server.teacher.hloc.default_conf`) exits 2 instead of learning from labels
+    another teacher made. Call it under the labels' `built` lock."""
     from condo.errors import fail
     from shared.durable import atomic_write
 
     record, now = cache.with_suffix(".teacher.json"), teacher_record(bench, teacher)
-    with built(record) as done:
-        if not done:
-            atomic_write(record, json.dumps(now, indent=1).encode())
-            return
-    if json.loads(record.read_text()) != now:
-        fail(f"{cache} holds labels of another teacher conf than today's (recorded in {record.name}); remove "
-             f"{cache.parent} or pass another --work")
+    stored = {} if fresh or not record.is_file() else json.loads(record.read_text())["scenes"]
+    for scene, entry in now.items():
+        old = stored.get(scene)
+        if old is None:
+            continue
+        if old["conf"] != entry["conf"] or (None not in (old["map"], entry["map"]) and old["map"] != entry["map"]):
+            key = bench.label_key(teacher)
+            fail(f"{cache} holds labels that another teacher conf made for scene {scene!r} (recorded in "
+                 f"{record.name}); remove it, {record.name} and what learnt from them (the condo-{key}* and "
+                 f"retrain_teacher-{key} folders under {cache.parent}), or pass another --work")
+    merged = {**stored, **{s: e if stored.get(s) is None or stored[s]["map"] is None else stored[s]
+                           for s, e in now.items()}}
+    if merged != stored:
+        atomic_write(record, json.dumps({"teacher": teacher, "scenes": merged}, indent=1).encode())
 
 
 def label(bench, teacher: str, cache: Path) -> None:

@@ -185,7 +185,7 @@ class Bench:
         with built(cache) as done:
             if not done:
                 labels_.label(self, teacher, cache)
-        labels_.claim_labels(self, teacher, cache)
+            labels_.claim_labels(self, teacher, cache, fresh=not done)
         return json.loads(cache.read_text())
 
     def evaluate(self, ckpt: Path) -> dict:

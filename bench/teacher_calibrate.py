@@ -25,8 +25,9 @@ from server.teacher.label_quality import Evidence, Sample
 CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 3}
 # Wide open, but with the candidate-spread check on (never failing) so that the spread is computed.
 RECORD_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
-               "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_candidate_spread_m": 1e9,
-               "refine_required": False}
+               "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_reprojection_px": None,
+               "max_candidate_spread_m": 1e9, "refine_required": False, "max_refine_shift_m": None,
+               "max_refine_position_std_m": None}
 # One score each, oriented so that higher means "more likely right"; None (not computed) scores lowest.
 SCORES = {
     "inliers": lambda e: e.num_inliers,
@@ -79,7 +80,7 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
 
     conf = dict(conf or {})
     # The effective conf, defaults included (as JSON reads it back): a changed default measures again.
-    query = json.loads(json.dumps({k: v for k, v in hloc.merge_conf(conf).items() if k != "gate"}))
+    query = json.loads(json.dumps(hloc.merge_conf({**conf, "gate": RECORD_GATE})))
     base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "gate": RECORD_GATE,
             "query": query}
     by_condition = {}

@@ -108,8 +108,8 @@ def evaluate(
     trained = manifest.get("trained_scans") if frames == "all" else []
     if trained is None:
         fail(f"--frames all: {ckpt_dir}'s manifest does not record the scans it trained on (trained_scans: a "
-             "model from before they were recorded, or a round of one); every frame of such a scan is not "
-             "unseen, so only --frames heldout is meaningful for it")
+             "model from before they were recorded, one that learnt from uploads, or a round of one); every "
+             "frame of such a scan is not unseen, so only --frames heldout is meaningful for it")
     result = evaluate_dataset(model, dataset, manifest["preprocess"], split_seed=split_seed, frames=frames,
                               exclude_scans=trained)
     if as_json:

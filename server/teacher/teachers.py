@@ -207,6 +207,17 @@ TEACHERS: dict[str, Callable[[Path | None, Dataset | None, dict], Teacher]] = {
 }
 
 
+def effective_conf(kind: str, conf: dict | None = None) -> dict:
+    """The conf a teacher of ``kind`` runs with, its class's defaults under ``conf``, without building it (no map
+    is loaded): what a cache of its labels depends on (`condo bench condo`)."""
+    conf = dict(conf or {})
+    if kind == "hloc":
+        return hloc.merge_conf(conf)
+    defaults = {"retrieval": RetrievalTeacher.default_conf, "noisy-gt": NoisyGroundTruthTeacher.default_conf,
+                "external": ExternalTeacher.default_conf}.get(kind, {})
+    return {**defaults, **conf}
+
+
 def load_teacher(kind: str, *, map_path: Path | None = None, dataset: Dataset | None = None,
                  conf: dict | None = None) -> Teacher:
     """Build a teacher by name; `conf` is the teacher's own settings (see each class's default_conf)."""

@@ -62,8 +62,8 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
     ``frames="all"``: every frame of each scan instead of its held-out ones, the whole condition, for a
     model that never trained on those scans (Train-only on the inference scans: its training frames make
     the training scans' figures meaningless, and any model that learnt from an inference scan has seen
-    its learnable frames). ``exclude_scans`` (the manifest's ``trained_scans`` there, `condo eval`) are left
-    out and listed under ``excluded``.
+    its learnable frames). ``exclude_scans`` (``scene/scan`` keys: the manifest's ``trained_scans`` there,
+    `condo eval`) are left out and listed under ``excluded``.
     """
     if frames not in FRAMES:
         raise ValueError(f"frames={frames!r}: choose from {FRAMES}")
@@ -72,7 +72,7 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
     per_scan, pooled = {}, {"train": ([], []), "inference": ([], [])}
     parts = split(dataset, known, split_seed)
     for scan in dataset.scans:
-        if scan.scene not in known or scan.name in exclude_scans:
+        if scan.scene not in known or f"{scan.scene}/{scan.name}" in exclude_scans:
             continue
         chosen = parts.heldout_of(scan.name) if frames == "heldout" else scan.frames
         t, q = predict(model, chosen, preprocess_conf, cache=cache)
@@ -87,5 +87,5 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
         out[role] = summarize(*joined)
     out["scans"] = per_scan
     if exclude_scans:
-        out["excluded"] = sorted(s.name for s in dataset.scans if s.name in exclude_scans)
+        out["excluded"] = sorted(s.name for s in dataset.scans if f"{s.scene}/{s.name}" in exclude_scans)
     return out

@@ -29,12 +29,13 @@ def samples_from_frames(frames: list[Frame], source: Literal["gt", "teacher"] = 
 
 
 def trained_scans(samples: list[Sample], parent: dict | None = None) -> list[str] | None:
-    """The manifest's ``trained_scans``: every dataset scan a model has learnt a frame of, its parent's included
-    (None when the parent's manifest does not record them: then nobody knows). `condo eval --frames all`
-    leaves these scans out: their frames are not unseen."""
-    if parent is not None and parent.get("trained_scans") is None:
+    """The manifest's ``trained_scans``: every dataset scan (``scene/scan``) a model has learnt a frame of, its
+    parent's included. None where nobody knows: the parent's manifest does not record them, or a sample has
+    no scan (an upload, which may be a frame of any scan). `condo eval --frames all` leaves these scans out
+    (their frames are not unseen) and refuses None."""
+    if (parent is not None and parent.get("trained_scans") is None) or any(s.scan is None for s in samples):
         return None
-    return sorted({*(parent or {}).get("trained_scans", []), *(s.scan for s in samples if s.scan is not None)})
+    return sorted({*(parent or {}).get("trained_scans", []), *(f"{s.scene}/{s.scan}" for s in samples)})
 
 
 def read_image(path: Path) -> np.ndarray:

@@ -403,3 +403,35 @@ def test_labels_made_by_another_teacher_conf_are_refused_not_reused(smoke_datase
     assert again.exit_code == 2 and "another teacher conf" in again.output
     record.unlink()  # labels from before the record adopt the teacher they are used with next
     assert CliRunner().invoke(app, args).exit_code == 0 and record.is_file()
+
+
+def test_a_label_record_is_compared_per_scene_so_one_head_reads_the_labels_of_several(tmp_path, monkeypatch):
+    """posetransformer labels every scene of pose-change, posenet only the first: posenet reads them; a
+    scene whose teacher conf changed is refused."""
+    import typer
+
+    from bench import condo_labels
+    from server.teacher.teachers import NoisyGroundTruthTeacher
+
+    class Setting:  # what `claim_labels` reads of a `Bench`
+        def __init__(self, scenes):
+            self._scenes = scenes
+
+        def scenes(self):
+            return self._scenes
+
+        def map_path(self, scene):
+            return tmp_path / f"map-{scene}.npz"
+
+        def label_key(self, teacher):
+            return teacher
+
+    cache = tmp_path / "labels-noisy-gt.json"
+    condo_labels.claim_labels(Setting(["block", "room"]), "noisy-gt", cache, fresh=True)
+    condo_labels.claim_labels(Setting(["block"]), "noisy-gt", cache, fresh=False)
+    recorded = json.loads(cache.with_suffix(".teacher.json").read_text())["scenes"]
+    assert set(recorded) == {"block", "room"}
+    monkeypatch.setitem(NoisyGroundTruthTeacher.default_conf, "seed", 1)  # (sigma_m: the bench overrides it)
+    with pytest.raises(typer.Exit) as exit_:
+        condo_labels.claim_labels(Setting(["block"]), "noisy-gt", cache, fresh=False)
+    assert exit_.value.exit_code == 2

@@ -94,18 +94,28 @@ def test_a_second_run_reads_the_cache_and_a_refresh_repeats_the_evidence(report,
     assert refreshed["leave_one_condition_out"] == report["leave_one_condition_out"]
 
 
-def test_a_changed_default_of_the_query_conf_measures_again(smoke_dir, smoke_map, tmp_path, monkeypatch):
-    from server.teacher import hloc
+@pytest.mark.parametrize("module, key, value", [
+    ("hloc", "retrieval_top_k", 6),                 # a query default
+    ("label_quality", "max_reprojection_px", 3.0),  # a gate default the recording gate does not name
+])
+def test_a_changed_default_of_the_query_conf_measures_again(smoke_dir, smoke_map, tmp_path, monkeypatch, module,
+                                                           key, value):
+    from bench import teacher_calibrate
+    from server.teacher import hloc, label_quality
 
+    defaults = {"hloc": hloc.default_conf, "label_quality": label_quality.default_conf}[module]
+    if module == "label_quality":  # as if the recording gate had been written before the threshold existed
+        monkeypatch.setattr(teacher_calibrate, "RECORD_GATE",
+                            {k: v for k, v in teacher_calibrate.RECORD_GATE.items() if k != key})
     cache = tmp_path / "cache"
     calibrate(smoke_dir, smoke_map, cache)
     before = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")}
-    monkeypatch.setitem(hloc.default_conf, "retrieval_top_k", hloc.default_conf["retrieval_top_k"] + 1)
+    monkeypatch.setitem(defaults, key, value)
     calibrate(smoke_dir, smoke_map, cache)
     after = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")}
     assert set(after) == set(before) and all(after[n] != before[n] for n in before)
     header = json.loads(next(cache.glob("*.json")).read_text())["header"]
-    assert header["query"]["retrieval_top_k"] == hloc.default_conf["retrieval_top_k"]
+    assert (header["query"]["gate"] if module == "label_quality" else header["query"])[key] == value
 
 
 def test_a_night_frame_is_labelled_right_by_the_default_teacher_and_rejected_by_no_check(smoke_map, smoke):

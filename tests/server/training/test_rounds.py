@@ -50,17 +50,18 @@ def test_a_round_adds_the_scans_of_its_samples_to_its_parents_trained_scans(smok
     parts = split(dataset)
     inference = dataset.by_role("inference")[0]
     pool = samples_from_frames(parts.revealed_of(inference.name), source="teacher")[:4]
-    upload = Sample(pool[0].image_path, pool[0].pose, pool[0].scene, "teacher")  # an upload: no scan
-    run_round(smoke_checkpoint, samples_from_frames(parts.train), [*pool, upload], num_new=1,
-              out_dir=tmp_path / "v2", conf={"onnx": False})
+    run_round(smoke_checkpoint, samples_from_frames(parts.train), pool, num_new=1, out_dir=tmp_path / "v2",
+              conf={"onnx": False})
     parent = read_manifest(smoke_checkpoint)["trained_scans"]
-    assert read_manifest(tmp_path / "v2")["trained_scans"] == sorted({*parent, inference.name})
+    assert read_manifest(tmp_path / "v2")["trained_scans"] == sorted({*parent, f"{inference.scene}/{inference.name}"})
 
 
-def test_trained_scans_are_unknown_below_a_parent_that_does_not_record_them():
+def test_trained_scans_are_unknown_after_an_upload_or_below_a_parent_that_does_not_record_them():
     frame = Sample(Path("seq-04/frame-000000.color.png"), None, "block", "teacher", "seq-04")
-    assert trained_scans([frame]) == ["seq-04"]
-    assert trained_scans([frame], {"trained_scans": ["seq-01"]}) == ["seq-01", "seq-04"]
+    upload = Sample(Path("blobs/ab/cd.jpg"), None, "block", "teacher")  # an upload: it may be a frame of any scan
+    assert trained_scans([frame]) == ["block/seq-04"]
+    assert trained_scans([frame], {"trained_scans": ["block/seq-01"]}) == ["block/seq-01", "block/seq-04"]
+    assert trained_scans([frame, upload]) is None
     assert trained_scans([frame], {"weights_sha256": "..."}) is None  # a manifest from before the field
 
 

@@ -76,7 +76,7 @@ def test_a_model_records_the_scans_it_trained_on(smoke_dataset, smoke_checkpoint
     dataset = load_dataset(smoke_dataset)
     first = dataset.scenes[0]
     assert read_manifest(smoke_checkpoint)["trained_scans"] == sorted(
-        s.name for s in dataset.by_role("train") if s.scene == first)
+        f"{first}/{s.name}" for s in dataset.by_role("train") if s.scene == first)
 
 
 def test_eval_over_all_frames_leaves_out_the_scans_the_model_trained_on(smoke_dataset, smoke_checkpoint):
@@ -90,8 +90,10 @@ def test_eval_over_all_frames_leaves_out_the_scans_the_model_trained_on(smoke_da
     out = json.loads(result.stdout)
     dataset = load_dataset(smoke_dataset)
     trained = read_manifest(smoke_checkpoint)["trained_scans"]
-    assert out["excluded"] == trained and not set(out["scans"]) & set(trained)
-    unseen = [s for s in dataset.scans if s.scene == dataset.scenes[0] and s.name not in trained]
+    scene = dataset.scenes[0]
+    assert [f"{scene}/{name}" for name in out["excluded"]] == trained
+    assert not {f"{scene}/{name}" for name in out["scans"]} & set(trained)
+    unseen = [s for s in dataset.scans if s.scene == scene and f"{scene}/{s.name}" not in trained]
     assert unseen and {s.name: out["scans"][s.name]["n"] for s in unseen} == {s.name: len(s.frames) for s in unseen}
 
 
