@@ -48,17 +48,20 @@ def claim_labels(bench, teacher: str, cache: Path, fresh: bool) -> None:
 
     record, now = cache.with_suffix(".teacher.json"), teacher_record(bench, teacher)
     stored = {} if fresh or not record.is_file() else json.loads(record.read_text())["scenes"]
+    merged = dict(stored)
     for scene, entry in now.items():
         old = stored.get(scene)
         if old is None:
+            merged[scene] = entry
             continue
-        if old["conf"] != entry["conf"] or (None not in (old["map"], entry["map"]) and old["map"] != entry["map"]):
+        same_map = None in (old["map"], entry["map"]) or old["map"] == entry["map"]  # None: no map (yet)
+        if old["conf"] != entry["conf"] or not same_map:
             key = bench.label_key(teacher)
             fail(f"{cache} holds labels that another teacher conf made for scene {scene!r} (recorded in "
                  f"{record.name}); remove it, {record.name} and what learnt from them (the condo-{key}* and "
                  f"retrain_teacher-{key} folders under {cache.parent}), or pass another --work")
-    merged = {**stored, **{s: e if stored.get(s) is None or stored[s]["map"] is None else stored[s]
-                           for s, e in now.items()}}
+        if old["map"] is None:
+            merged[scene] = entry  # the same conf, its map now known
     if merged != stored:
         atomic_write(record, json.dumps({"teacher": teacher, "scenes": merged}, indent=1).encode())
 

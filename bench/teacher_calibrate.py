@@ -81,8 +81,7 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
     conf = dict(conf or {})
     # The effective conf, defaults included (as JSON reads it back): a changed default measures again.
     query = json.loads(json.dumps(hloc.merge_conf({**conf, "gate": RECORD_GATE})))
-    base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "gate": RECORD_GATE,
-            "query": query}
+    base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "query": query}
     by_condition = {}
     for scan in scans:
         frames = scan.frames[start::every]

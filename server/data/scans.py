@@ -27,6 +27,7 @@ from server.data.types import (  # noqa: F401  (re-exported: the types of a data
     Intrinsics,
     Scan,
     read_scan_frames,
+    scan_key,
     scene_extent,
 )
 

@@ -55,6 +55,11 @@ class Frame:
         return f"{self.scan}/{self.index:06d}"
 
 
+def scan_key(scene: str, scan: str) -> str:
+    """A scan's id across the scenes of a dataset (7-Scenes names its scans seq-01, ... in every scene)."""
+    return f"{scene}/{scan}"
+
+
 @dataclass
 class Scan:
     name: str

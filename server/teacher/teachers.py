@@ -71,7 +71,7 @@ class HlocTeacher:
 
     def __init__(self, scene_map: SceneMap, conf: dict | None = None):
         self.map = scene_map
-        self.conf = hloc.merge_conf(conf)
+        self.conf = effective_conf(self.name, conf)
         _single_thread(self.conf["seed"])
 
     def label(self, image_bgr: np.ndarray, intrinsics: Intrinsics, frame: Frame | None = None) -> TeacherResult:
@@ -93,7 +93,7 @@ class RetrievalTeacher:
 
     def __init__(self, scene_map: SceneMap, conf: dict | None = None):
         self.map = scene_map
-        self.conf = {**self.default_conf, **(conf or {})}
+        self.conf = effective_conf(self.name, conf)
 
     def label(self, image_bgr: np.ndarray, intrinsics: Intrinsics, frame: Frame | None = None) -> TeacherResult:
         t0 = time.perf_counter()
@@ -140,7 +140,7 @@ class NoisyGroundTruthTeacher:
     default_conf = {"sigma_m": 0.1, "sigma_deg": 1.0, "seed": 0}
 
     def __init__(self, conf: dict | None = None):
-        self.conf = {**self.default_conf, **(conf or {})}
+        self.conf = effective_conf(self.name, conf)
 
     def label(self, image_bgr: np.ndarray, intrinsics: Intrinsics, frame: Frame | None = None) -> TeacherResult:
         if frame is None or frame.pose is None:
@@ -160,7 +160,7 @@ class ExternalTeacher:
     default_conf = {"path": None, "format": "auto", "max_time_difference_s": 0.02}
 
     def __init__(self, conf: dict | None = None):
-        self.conf = {**self.default_conf, **(conf or {})}
+        self.conf = effective_conf(self.name, conf)
         if not self.conf["path"]:
             raise TeacherError("external teacher needs conf['path'], a TUM or Cambridge pose file")
         self.poses = external_poses.read_pose_file(Path(self.conf["path"]), self.conf["format"])
@@ -208,8 +208,9 @@ TEACHERS: dict[str, Callable[[Path | None, Dataset | None, dict], Teacher]] = {
 
 
 def effective_conf(kind: str, conf: dict | None = None) -> dict:
-    """The conf a teacher of ``kind`` runs with, its class's defaults under ``conf``, without building it (no map
-    is loaded): what a cache of its labels depends on (`condo bench condo`)."""
+    """The conf a teacher of ``kind`` runs with, its class's defaults under ``conf`` (each class takes its conf
+    from here), also without building it (no map is loaded): what a cache of its labels depends on (`condo
+    bench condo`)."""
     conf = dict(conf or {})
     if kind == "hloc":
         return hloc.merge_conf(conf)

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from server.data.scans import Dataset, Frame, split
+from server.data.scans import Dataset, Frame, scan_key, split
 from server.training.samples import ImageCache
 from shared.geometry import position_error, rotation_error_deg
 from shared.models.apr import APR, normalize_quaternion
@@ -69,10 +69,13 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
         raise ValueError(f"frames={frames!r}: choose from {FRAMES}")
     cache = cache or ImageCache(preprocess_conf)
     known = scenes or [s for s in dataset.scenes if s in model.scenes] or dataset.scenes
-    per_scan, pooled = {}, {"train": ([], []), "inference": ([], [])}
+    per_scan, pooled, excluded = {}, {"train": ([], []), "inference": ([], [])}, []
     parts = split(dataset, known, split_seed)
     for scan in dataset.scans:
-        if scan.scene not in known or f"{scan.scene}/{scan.name}" in exclude_scans:
+        if scan.scene not in known:
+            continue
+        if scan_key(scan.scene, scan.name) in exclude_scans:
+            excluded.append(scan.name)
             continue
         chosen = parts.heldout_of(scan.name) if frames == "heldout" else scan.frames
         t, q = predict(model, chosen, preprocess_conf, cache=cache)
@@ -87,5 +90,5 @@ def evaluate_dataset(model: APR, dataset: Dataset, preprocess_conf: dict[str, An
         out[role] = summarize(*joined)
     out["scans"] = per_scan
     if exclude_scans:
-        out["excluded"] = sorted(s.name for s in dataset.scans if f"{s.scene}/{s.name}" in exclude_scans)
+        out["excluded"] = sorted(excluded)
     return out

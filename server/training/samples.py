@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import torch
 
-from server.data.scans import Frame
+from server.data.scans import Frame, scan_key
 from shared.geometry import Pose
 from shared.preprocess import resize_for_model
 
@@ -35,7 +35,7 @@ def trained_scans(samples: list[Sample], parent: dict | None = None) -> list[str
     (their frames are not unseen) and refuses None."""
     if (parent is not None and parent.get("trained_scans") is None) or any(s.scan is None for s in samples):
         return None
-    return sorted({*(parent or {}).get("trained_scans", []), *(f"{s.scene}/{s.scan}" for s in samples)})
+    return sorted({*(parent or {}).get("trained_scans", []), *(scan_key(s.scene, s.scan) for s in samples)})
 
 
 def read_image(path: Path) -> np.ndarray:
