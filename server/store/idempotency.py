@@ -27,8 +27,10 @@ from dataclasses import dataclass
 
 from sqlalchemy import delete, tuple_, update
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import Session
 
+from server.store.driver_sql import DriverStatement, prepare
 from server.store.tables import IdempotencyKey, utcnow
 
 IN_FLIGHT, ANSWERED = "in_flight", "done"  # idempotency key states
@@ -58,12 +60,13 @@ class IdempotentRequest:
     owner: str  # the server instance that reserved it: the answer is stored only while it still owns it
 
 
-@functools.cache
-def _reserve_statement(dialect: str):
-    """``INSERT … ON CONFLICT DO NOTHING`` built once per dialect (a reservation per keyed upload: a
-    prebuilt Core statement skips building, keying and the ORM's bulk-insert path)."""
-    return (postgresql.insert if dialect == "postgresql" else sqlite.insert)(IdempotencyKey.__table__) \
-        .on_conflict_do_nothing()
+@functools.lru_cache(maxsize=32)
+def _reserve_statement(dialect: Dialect) -> DriverStatement:
+    """``INSERT … ON CONFLICT DO NOTHING``, compiled once per engine dialect and run on the driver's cursor
+    (a reservation per keyed upload, in the group-commit writer: `server.store.driver_sql`)."""
+    insert = (postgresql.insert if dialect.name == "postgresql" else sqlite.insert)(IdempotencyKey.__table__)
+    return prepare(insert.on_conflict_do_nothing(), dialect,
+                   ["principal", "key", "state", "owner", "beat_at", "created_at"])
 
 
 def _abandoned(row: IdempotencyKey, now: dt.datetime, lease_s: float, stale_s: float) -> bool:
@@ -78,7 +81,7 @@ def reserve_key(session: Session, principal: str, key: str, owner: str, lease_s:
     (the caller answers 409) or answered (the caller replays it). An in-flight key whose owner stopped
     beating ``lease_s`` ago belonged to a request that died: it is taken over (None)."""
     now = utcnow()
-    inserted = session.connection().execute(_reserve_statement(session.get_bind().dialect.name), {
+    inserted = _reserve_statement(session.get_bind().dialect).execute(session, {
         "principal": principal, "key": key, "state": IN_FLIGHT, "owner": owner, "beat_at": now, "created_at": now,
     }).rowcount
     if inserted:

@@ -14,10 +14,12 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
-from sqlalchemy import Executable, bindparam, insert, select, update
+from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import Session
 
+from server.store.driver_sql import DriverStatement, prepare
 from server.store.idempotency import ANSWERED, IN_FLIGHT, IdempotentRequest, KeyTakenOver
 from server.store.tables import LABEL_JOB, PENDING, IdempotencyKey, Image, Job
 from shared.schemas import ImageAccepted, ImageMetadata
@@ -44,24 +46,24 @@ def create_upload(session: Session, scene: str, blob: StoredBlob, meta: ImageMet
     racing on the same bytes never raise: the image is ``INSERT … ON CONFLICT (scene, sha256) DO NOTHING
     RETURNING id``, so the loser inserts nothing and reads the winner's row.
 
-    Core statements built once (`_statements`), not ORM objects: this runs once per upload inside the
-    group-commit writer, where the unit-of-work machinery and building a statement per call cost more
-    CPU than the SQL itself (docs/input.md, "Ingest").
+    Statements compiled once per dialect and run on the driver's cursor (`_statements`,
+    `server.store.driver_sql`): this runs once per upload inside the group-commit writer, where the engine's
+    per-call work costs several times the SQL itself (docs/input.md, "Ingest").
     """
-    conn, sql = session.connection(), _statements(session.get_bind().dialect.name)
-    image_id = conn.execute(sql.insert_image, {
+    sql = _statements(session.get_bind().dialect)
+    row = sql.insert_image.execute(session, {
         "scene": scene, "sha256": blob.sha256, "blob_path": blob.blob_path, "content_type": blob.content_type,
         "bytes": blob.size, "width": blob.width, "height": blob.height, "client_id": meta.client_id,
-        "metadata": meta.model_dump(mode="json", exclude_none=True)}).scalar()  # `metadata`: the column of `Image.meta`
-    if image_id is not None:
-        conn.execute(sql.insert_job, {"kind": LABEL_JOB, "scene": scene, "image_id": image_id})
+        "metadata": meta.model_dump(mode="json", exclude_none=True)}).fetchone()  # `metadata`: `Image.meta`
+    if row is not None:
+        image_id = row[0]
+        sql.insert_job.execute(session, {"kind": LABEL_JOB, "scene": scene, "image_id": image_id})
         answer = ImageAccepted(id=image_id, scene=scene, sha256=blob.sha256, status=PENDING, duplicate=False)
     else:
-        existing = conn.execute(sql.find_image, {"b_scene": scene, "b_sha256": blob.sha256}).one()
-        answer = ImageAccepted(id=existing.id, scene=scene, sha256=blob.sha256, status=existing.status,
-                               duplicate=True)
+        existing_id, status = sql.find_image.execute(session, {"b_scene": scene, "b_sha256": blob.sha256}).fetchone()
+        answer = ImageAccepted(id=existing_id, scene=scene, sha256=blob.sha256, status=status, duplicate=True)
     if idempotency is not None:
-        answered = conn.execute(sql.answer_key, {
+        answered = sql.answer_key.execute(session, {
             "b_principal": idempotency.principal, "b_key": idempotency.key, "b_owner": idempotency.owner,
             "fingerprint": idempotency.fingerprint, "response": answer.model_dump()}).rowcount
         if not answered:  # another instance took the key over (ours looked dead): roll this unit back
@@ -71,26 +73,29 @@ def create_upload(session: Session, scene: str, blob: StoredBlob, meta: ImageMet
 
 @dataclass(frozen=True)
 class _Statements:
-    insert_image: Executable  # RETURNING the new id, nothing on a duplicate
-    insert_job: Executable
-    find_image: Executable
-    answer_key: Executable
+    insert_image: DriverStatement  # RETURNING the new id, nothing on a duplicate
+    insert_job: DriverStatement
+    find_image: DriverStatement
+    answer_key: DriverStatement
 
 
-@functools.cache
-def _statements(dialect: str) -> _Statements:
-    """The upload's statements for a dialect (``sqlite`` or ``postgresql``), built once: a statement
-    object is immutable and memoizes its cache key, so executing it again skips building and keying it."""
+@functools.lru_cache(maxsize=32)
+def _statements(dialect: Dialect) -> _Statements:
+    """The upload's statements for an engine's dialect, compiled once (`server.store.driver_sql.prepare`)."""
     images, jobs, keys = Image.__table__, Job.__table__, IdempotencyKey.__table__
-    dialect_insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
+    dialect_insert = postgresql.insert if dialect.name == "postgresql" else sqlite.insert
+    image_columns = ["scene", "sha256", "blob_path", "content_type", "bytes", "width", "height", "client_id",
+                     "metadata"]
     return _Statements(
-        insert_image=dialect_insert(images).on_conflict_do_nothing(index_elements=["scene", "sha256"])
-        .returning(images.c.id),
-        insert_job=insert(jobs),
-        find_image=select(images.c.id, images.c.status).where(
+        insert_image=prepare(dialect_insert(images).on_conflict_do_nothing(index_elements=["scene", "sha256"])
+                             .returning(images.c.id), dialect, image_columns),
+        insert_job=prepare(insert(jobs), dialect, ["kind", "scene", "image_id"]),
+        find_image=prepare(select(images.c.id, images.c.status).where(
             images.c.scene == bindparam("b_scene"), images.c.sha256 == bindparam("b_sha256")),
-        answer_key=update(keys).where(keys.c.principal == bindparam("b_principal"),
-                                      keys.c.key == bindparam("b_key"), keys.c.owner == bindparam("b_owner"),
-                                      keys.c.state == IN_FLIGHT)
-        .values(state=ANSWERED, status_code=201),  # + fingerprint, response from the parameters
+            dialect, ["b_scene", "b_sha256"]),
+        answer_key=prepare(update(keys).where(keys.c.principal == bindparam("b_principal"),
+                                              keys.c.key == bindparam("b_key"), keys.c.owner == bindparam("b_owner"),
+                                              keys.c.state == IN_FLIGHT)
+                           .values(state=ANSWERED, status_code=201),  # + fingerprint, response from the call
+                           dialect, ["b_principal", "b_key", "b_owner", "fingerprint", "response"]),
     )
