@@ -4,9 +4,12 @@ Both run as their own process on loopback (uvicorn, one worker): (a) `condo serv
 data dir with one registered scene, durability on (blob fsync + synchronous=FULL commit per upload);
 (b) `bare_app`, a pure ASGI app that reads the whole body and answers 201 with a small JSON. K client
 threads (one `httpx.Client` each) post real JPEG bodies for a bounded duration; every body is distinct (a
-JPEG comment segment carries a counter), so the server never takes its duplicate shortcut. The ratio is
-(a)'s acknowledged uploads per second over (b)'s, after a short warm-up load that is not counted (every
-uvicorn worker started, caches filled); ``load`` is the machine's load average after the runs;
+JPEG comment segment carries a counter), so the server never takes its duplicate shortcut. Both servers
+are up side by side, each warmed up by a short load that is not counted (every uvicorn worker started,
+caches filled); then ``repeat`` load segments run on each in turn (bare, real, bare, real, ...), so a
+machine whose speed drifts (a shared VM) slows both alike. A pair's ratio is (a)'s acknowledged uploads
+per second over (b)'s in the segments next to each other; ``ratio`` is the median of the pairs', and the
+summaries pool every segment of a server. ``load`` is the machine's load average after the runs;
 ``cpu_ms`` is each server process's CPU time (user + system, all its threads, from ``/proc/PID/stat``) per
 acknowledged upload. Both servers run the same uvicorn configuration (`server_options`: httptools + uvloop
 when installed), so the ratio compares the application, not two HTTP stacks.
@@ -16,7 +19,7 @@ when installed), so the ratio compares the application, not two HTTP stacks.
 profiled run are not the measurement (cProfile roughly doubles the CPU per call).
 
 ```bash
-condo bench ingest --clients 32 --seconds 20 --json
+condo bench ingest --clients 32 --seconds 10 --workers 2 --repeat 3 --json
 ```
 """
 
@@ -51,6 +54,7 @@ default_conf = {
     "height": 240,
     "workers": 1,  # server processes of both servers (uvicorn workers sharing the port)
     "keyed": True,  # each upload carries an Idempotency-Key, as the SDK sends (False: one writer unit fewer)
+    "repeat": 1,  # load segments per server, alternating bare and real (the ratio: the median of the pairs')
 }
 
 
@@ -217,35 +221,63 @@ def cpu_seconds(pid: int) -> float:
     return total
 
 
+def _pooled(loads: list[Load]) -> Load:
+    out = Load()
+    for load in loads:
+        out.requests += load.requests
+        out.acknowledged += load.acknowledged
+        out.seconds += load.seconds
+        out.latencies_ms += load.latencies_ms
+        for k, v in load.errors.items():
+            out.errors[k] = out.errors.get(k, 0) + v
+    return out
+
+
 def run(conf: dict | None = None) -> dict:
-    """Bare endpoint first, then the real server, same load; returns both summaries and the ratio."""
+    """Both servers up side by side; ``repeat`` load segments on each, alternating bare, real, bare, ...;
+    returns both pooled summaries, each pair's ratio and their median (``ratio``)."""
     from condo.demo.services import free_port
 
     conf = {**default_conf, **(conf or {})}
     jpeg = base_jpeg(conf["width"], conf["height"])
     token = "bench-client-" + secrets.token_urlsafe(8)
-    results = {}
+    path = f"/v1/scenes/{SCENE}/images"
+    loads: dict[str, list[Load]] = {"bare": [], "real": []}
+    cpu = {"bare": 0.0, "real": 0.0}
+    procs: dict[str, tuple[subprocess.Popen, str]] = {}
     with tempfile.TemporaryDirectory(prefix="condo-bench-ingest-") as tmp:
         data_dir = Path(tmp) / "data"
         prepare_data_dir(data_dir)
-        for kind in ("bare", "real"):
-            port = free_port()
-            proc = start(kind, data_dir, port, token, conf["workers"])
-            try:
-                wait_up(f"http://127.0.0.1:{port}", proc)
-                path = f"/v1/scenes/{SCENE}/images"
+        try:
+            for kind in ("bare", "real"):
+                port = free_port()
+                procs[kind] = (start(kind, data_dir, port, token, conf["workers"]), f"http://127.0.0.1:{port}")
+                wait_up(procs[kind][1], procs[kind][0])
                 # warm-up, not counted: every worker process started and imported, caches filled
-                drive(f"http://127.0.0.1:{port}", token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path,
+                drive(procs[kind][1], token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path,
                       keyed=conf["keyed"])
-                cpu0 = cpu_seconds(proc.pid)
-                results[kind] = drive(f"http://127.0.0.1:{port}", token, conf["clients"], conf["seconds"], jpeg,
-                                      path, keyed=conf["keyed"]).summary()
-                results[kind]["cpu_ms"] = round(1e3 * (cpu_seconds(proc.pid) - cpu0)
-                                                / max(results[kind]["acknowledged"], 1), 2)
-            finally:  # SIGINT: uvicorn re-raises the signal it caught, and cProfile dumps on KeyboardInterrupt
+            for _ in range(conf["repeat"]):
+                for kind in ("bare", "real"):
+                    proc, url = procs[kind]
+                    cpu0 = cpu_seconds(proc.pid)
+                    loads[kind].append(drive(url, token, conf["clients"], conf["seconds"], jpeg, path,
+                                             keyed=conf["keyed"]))
+                    cpu[kind] += cpu_seconds(proc.pid) - cpu0
+        finally:  # SIGINT: uvicorn re-raises the signal it caught, and cProfile dumps on KeyboardInterrupt
+            for proc, _ in procs.values():
                 proc.send_signal(signal.SIGINT if os.environ.get("CONDO_BENCH_PROFILE") else signal.SIGTERM)
+            for proc, _ in procs.values():
                 proc.wait(60)
-    results["ratio"] = round(results["real"]["per_s"] / max(results["bare"]["per_s"], 1e-9), 3)
+    results: dict = {}
+    for kind in ("bare", "real"):
+        pooled = _pooled(loads[kind])
+        results[kind] = pooled.summary()
+        results[kind]["cpu_ms"] = round(1e3 * cpu[kind] / max(pooled.acknowledged, 1), 2)
+    pairs = [round((r.acknowledged / r.seconds) / max(b.acknowledged / b.seconds, 1e-9), 3)
+             for b, r in zip(loads["bare"], loads["real"], strict=True)]
+    results["pairs"] = pairs
+    results["segments"] = {kind: [round(x.acknowledged / x.seconds, 1) for x in loads[kind]] for kind in loads}
+    results["ratio"] = statistics.median(pairs)
     results["load"] = [round(x, 2) for x in os.getloadavg()]  # 1/5/15-min load after the runs: how shared the CPU was
     results["conf"] = conf
     from server.core.config import server_options
@@ -259,12 +291,14 @@ def command(clients: int = typer.Option(default_conf["clients"], help="concurren
             workers: int = typer.Option(default_conf["workers"], help="server processes of both servers"),
             keyed: bool = typer.Option(True, "--keys/--no-keys", help="send an Idempotency-Key with each upload, "
                                        "as the SDK does (--no-keys: what the key's reservation costs)"),
+            repeat: int = typer.Option(default_conf["repeat"], help="load segments per server, alternating bare "
+                                       "and real; the ratio is the median of the pairs' (a drifting machine)"),
             as_json: bool = typer.Option(False, "--json")) -> None:
     """Uploads/s, p50/p99 of the real server vs a bare uvicorn endpoint (same load, same run), and the ratio."""
-    if clients < 1 or seconds <= 0 or workers < 1:
-        typer.echo("--clients and --workers must be >= 1 and --seconds > 0", err=True)
+    if clients < 1 or seconds <= 0 or workers < 1 or repeat < 1:
+        typer.echo("--clients, --workers and --repeat must be >= 1 and --seconds > 0", err=True)
         raise typer.Exit(2)
-    results = run({"clients": clients, "seconds": seconds, "workers": workers, "keyed": keyed})
+    results = run({"clients": clients, "seconds": seconds, "workers": workers, "keyed": keyed, "repeat": repeat})
     if as_json:
         typer.echo(json.dumps(results, indent=2))
         return
@@ -273,4 +307,4 @@ def command(clients: int = typer.Option(default_conf["clients"], help="concurren
         typer.echo(f"{kind:5s} {r['per_s']:7.1f}/s  p50 {r['p50_ms']} ms  p99 {r['p99_ms']} ms  "
                    f"server CPU {r['cpu_ms']} ms/upload  "
                    f"({r['acknowledged']}/{r['requests']} acknowledged, errors {r['errors']})")
-    typer.echo(f"ratio real/bare: {results['ratio']:.2f}  (load {results['load']})")
+    typer.echo(f"ratio real/bare: {results['ratio']:.2f}  (pairs {results['pairs']}, load {results['load']})")

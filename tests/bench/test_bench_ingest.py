@@ -34,7 +34,21 @@ def test_bench_ingest_reports_ratio_latency_and_cpu_per_upload():
         assert run["p50_ms"] <= run["p99_ms"]
         if os.path.exists("/proc/self/stat"):
             assert run["cpu_ms"] > 0
-    assert report["ratio"] == round(report["real"]["per_s"] / report["bare"]["per_s"], 3)
+    assert report["pairs"] == [report["ratio"]]  # one segment per server: one pair
+    assert report["ratio"] == pytest.approx(report["real"]["per_s"] / report["bare"]["per_s"], abs=2e-3)
+
+
+def test_bench_ingest_alternates_segments_and_reports_the_median_pair():
+    result = CliRunner().invoke(app, ["bench", "ingest", "--clients", "2", "--seconds", "0.5", "--repeat", "3",
+                                      "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert len(report["pairs"]) == 3 and report["ratio"] == sorted(report["pairs"])[1]
+    assert report["bare"]["seconds"] >= 1.5 and report["real"]["seconds"] >= 1.5  # three segments pooled
+
+
+def test_bench_ingest_refuses_a_repeat_below_one():
+    assert CliRunner().invoke(app, ["bench", "ingest", "--repeat", "0"]).exit_code == 2
 
 
 def test_bench_ingest_refuses_a_non_positive_duration():

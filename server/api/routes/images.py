@@ -178,16 +178,42 @@ def _store(scene: str, blob: StoredBlob, meta: ImageMetadata, idem: IdempotentRe
     return create_upload(session, scene, blob, meta, idem)
 
 
+def _write_failed(e: Exception) -> Exception:
+    """What a failed group-commit unit answers: 409 for a key taken over, 507 for a full disk, else itself."""
+    if isinstance(e, KeyTakenOver):  # our key looked dead and a retry took it: that retry answers, not we
+        return ApiError(409, "idempotency_in_flight", str(e))
+    if group_commit.is_disk_full(e) or is_disk_full(e):
+        return _storage_full(e)
+    return e
+
+
 async def _write(writer: group_commit.GroupWriter, fn):
-    """Run ``fn(session)`` in the next group commit; a full disk is 507."""
+    """Run ``fn(session)`` in the next group commit (awaited on the event loop)."""
     try:
         return await writer.run(fn)
-    except KeyTakenOver as e:  # our key looked dead and a retry took it: that retry answers, not we
-        raise ApiError(409, "idempotency_in_flight", str(e)) from e
     except Exception as e:
-        if group_commit.is_disk_full(e) or is_disk_full(e):
-            raise _storage_full(e) from e
-        raise
+        failed = _write_failed(e)
+        if failed is e:
+            raise
+        raise failed from e
+
+
+def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: str, data: bytes,
+                  info: imagecheck.ImageInfo, meta: ImageMetadata,
+                  key: tuple[str, str] | None) -> tuple[StoredBlob, ImageAccepted]:
+    """On an upload thread: the blob (`_check_and_write_blob`), then its row and label job through the
+    group-commit writer, this thread waiting for the commit (one hop from the event loop for both: the
+    loop does not wake in between). ``key``: (principal, Idempotency-Key) reserved for this request."""
+    blob = _check_and_write_blob(settings, data, info)
+    idem = (IdempotentRequest(key[0], key[1], _fingerprint(scene, blob.sha256, meta), writer.owner)
+            if key is not None else None)
+    try:
+        return blob, writer.submit(lambda s: _store(scene, blob, meta, idem, s)).result()
+    except Exception as e:
+        failed = _write_failed(e)
+        if failed is e:
+            raise
+        raise failed from e
 
 
 def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
@@ -272,10 +298,8 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
             info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
         except imagecheck.InvalidImage as e:
             raise ApiError(422, e.error, str(e)) from e
-        blob = await _in_thread(_check_and_write_blob, settings, data, info)
-        idem = (IdempotentRequest(principal, idempotency_key, _fingerprint(scene, blob.sha256, meta), writer.owner)
-                if reserved else None)
-        answer = await _write(writer, lambda s: _store(scene, blob, meta, idem, s))
+        blob, answer = await _in_thread(_store_upload, settings, writer, scene, data, info, meta,
+                                        (principal, idempotency_key) if reserved else None)
         reserved = False  # the key row now holds the answer
         # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
         # repairs a row whose earlier answer failed here)
