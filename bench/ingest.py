@@ -8,11 +8,13 @@ JPEG comment segment carries a counter), so the server never takes its duplicate
 are up side by side, each warmed up by a short load that is not counted (every uvicorn worker started,
 caches filled); then ``repeat`` load segments run on each in turn (bare, real, bare, real, ...), so a
 machine whose speed drifts (a shared VM) slows both alike. A pair's ratio is (a)'s acknowledged uploads
-per second over (b)'s in the segments next to each other; ``ratio`` is the median of the pairs', and the
-summaries pool every segment of a server. ``load`` is the machine's load average after the runs;
-``cpu_ms`` is each server process's CPU time (user + system, all its threads, from ``/proc/PID/stat``) per
-acknowledged upload. Both servers run the same uvicorn configuration (`server_options`: httptools + uvloop
-when installed), so the ratio compares the application, not two HTTP stacks.
+per second over (b)'s in the segments next to each other; ``ratio`` is the median of the pairs', the
+summaries pool every segment of a server and ``pooled_ratio`` is theirs (the first pair, right after the
+warm-up, is the coldest: on a fresh database its real segment measured lowest). ``load`` is the machine's
+load average after the runs; ``cpu_ms`` is each server process's CPU time (user + system, all its threads,
+from ``/proc/PID/stat``) per acknowledged upload. Both servers run the same uvicorn configuration
+(`server_options`: httptools + uvloop when installed), so the ratio compares the application, not two HTTP
+stacks.
 
 ``CONDO_BENCH_PROFILE=DIR`` runs the real server under cProfile (event-loop thread only) and writes
 ``DIR/real.prof`` when it stops; read it with ``python -m pstats DIR/real.prof``. The numbers of a
@@ -54,7 +56,7 @@ default_conf = {
     "height": 240,
     "workers": 1,  # server processes of both servers (uvicorn workers sharing the port)
     "keyed": True,  # each upload carries an Idempotency-Key, as the SDK sends (False: one writer unit fewer)
-    "repeat": 1,  # load segments per server, alternating bare and real (the ratio: the median of the pairs')
+    "repeat": 3,  # load segments per server, alternating bare and real (the ratio: the median of the pairs')
 }
 
 
@@ -278,6 +280,7 @@ def run(conf: dict | None = None) -> dict:
     results["pairs"] = pairs
     results["segments"] = {kind: [round(x.acknowledged / x.seconds, 1) for x in loads[kind]] for kind in loads}
     results["ratio"] = statistics.median(pairs)
+    results["pooled_ratio"] = round(results["real"]["per_s"] / max(results["bare"]["per_s"], 1e-9), 3)  # every segment
     results["load"] = [round(x, 2) for x in os.getloadavg()]  # 1/5/15-min load after the runs: how shared the CPU was
     results["conf"] = conf
     from server.core.config import server_options

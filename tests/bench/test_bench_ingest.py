@@ -24,7 +24,7 @@ def test_serve_picks_the_c_parser_and_loop_when_installed():
 
 
 def test_bench_ingest_reports_ratio_latency_and_cpu_per_upload():
-    result = CliRunner().invoke(app, ["bench", "ingest", "--clients", "2", "--seconds", "1", "--json"])
+    result = CliRunner().invoke(app, ["bench", "ingest", "--clients", "2", "--seconds", "1", "--repeat", "1", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     assert report["uvicorn"] == server_options()
@@ -44,6 +44,7 @@ def test_bench_ingest_alternates_segments_and_reports_the_median_pair():
     assert result.exit_code == 0, result.output
     report = json.loads(result.output)
     assert len(report["pairs"]) == 3 and report["ratio"] == sorted(report["pairs"])[1]
+    assert report["pooled_ratio"] == round(report["real"]["per_s"] / report["bare"]["per_s"], 3)
     assert report["bare"]["seconds"] >= 1.5 and report["real"]["seconds"] >= 1.5  # three segments pooled
 
 
