@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import itertools
 import os
+import secrets
 import shutil
 import sys
 import tempfile
@@ -167,11 +169,42 @@ def atomic_open(path: Path, prefix: str = TMP_PREFIX, sync: bool = True) -> Iter
         fsync_dir(path.parent)
 
 
+_tmp_names = itertools.count()
+_TMP_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+_tmp_tag = secrets.token_hex(4)  # this process's temporary names (O_EXCL decides; the tag avoids retries)
+
+
+def _create_tmp(directory: str) -> tuple[int, str]:
+    """A new, empty temporary file in ``directory``: (descriptor, path)."""
+    while True:
+        tmp = os.path.join(directory, f"{TMP_PREFIX}{_tmp_tag}-{next(_tmp_names)}")
+        try:
+            return os.open(tmp, _TMP_FLAGS, 0o644), tmp
+        except FileExistsError:  # a forked copy of this process took the name
+            continue
+
+
 def atomic_write(path: Path, data: bytes, sync: bool = True) -> None:
-    """Replace `path` with `data` atomically and durably (see `atomic_open`; ``sync=False``: durable after
-    the next `sync_filesystem`)."""
-    with atomic_open(path, sync=sync) as f:
-        f.write(data)
+    """Replace `path` with `data` atomically and durably (as `atomic_open`; ``sync=False``: durable after
+    the next `sync_filesystem`). Without a file object: with ``sync=False`` four system calls (open,
+    write, close, rename), and on the upload path each is a GIL hand-over (docs/input.md, "Seventh pass")."""
+    directory = os.path.dirname(path)
+    fd, tmp = _create_tmp(directory)
+    try:
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            if sync:
+                os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if sync:
+        fsync_dir(Path(directory))
 
 
 def make_dirs(directory: Path, sync: bool = True) -> None:

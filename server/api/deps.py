@@ -111,22 +111,23 @@ class AuthMiddleware:
         await self.app(scope, receive, send)
 
 
-def _principal(request: Request, credentials: HTTPAuthorizationCredentials | None, needed: Role) -> str:
+def principal_of(request: Request, needed: Role) -> str:
     """The middleware's answer for this request when it checked the same role (it always does under
-    ``/v1``), else `authenticate` on the credentials (one dependency less to solve per request)."""
+    ``/v1``), else `authenticate` on its Authorization header. The upload route calls it directly (it
+    solves no dependency); the aliases below declare the bearer scheme in the OpenAPI."""
     found = request.scope.get("state", {}).get(AUTHENTICATED)
     if found is not None and found[0] is needed:
         return found[1]
-    return authenticate(request.app.state.settings, credentials and credentials.scheme,
-                        credentials and credentials.credentials, needed)
+    scheme, token = parse_authorization(request.headers.get("authorization"))
+    return authenticate(request.app.state.settings, scheme, token, needed)
 
 
-async def require_client(request: Request, credentials: Credentials) -> str:
-    return _principal(request, credentials, Role.client)
+async def require_client(request: Request, _: Credentials) -> str:
+    return principal_of(request, Role.client)
 
 
-async def require_admin(request: Request, credentials: Credentials) -> str:
-    return _principal(request, credentials, Role.admin)
+async def require_admin(request: Request, _: Credentials) -> str:
+    return principal_of(request, Role.admin)
 
 
 ClientAuth = Annotated[str, Depends(require_client)]

@@ -93,8 +93,11 @@ class LocalStore:
 
     def put(self, key: str, data: bytes, sync: bool = True) -> None:
         path = self.path(key)
-        make_dirs(path.parent, sync)
-        atomic_write(path, data, sync)
+        try:
+            atomic_write(path, data, sync)
+        except FileNotFoundError:  # a new directory: made only then (no stat per put in the common case)
+            make_dirs(path.parent, sync)
+            atomic_write(path, data, sync)
 
     def sync(self) -> None:  # concurrent callers share one syncfs (`shared.durable.group_sync`)
         group_sync(self.root).sync()

@@ -49,6 +49,29 @@ def test_an_exception_mid_write_of_a_new_file_leaves_nothing(tmp_path: Path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_failed_atomic_write_keeps_the_old_file_and_removes_the_temporary_one(tmp_path: Path, monkeypatch):
+    (tmp_path / "a.bin").write_bytes(b"old")
+
+    def full(fd, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "write", full)
+    with pytest.raises(OSError) as e:
+        durable.atomic_write(tmp_path / "a.bin", b"new")
+    assert durable.is_disk_full(e.value)
+    assert (tmp_path / "a.bin").read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin"]
+
+
+def test_atomic_write_skips_a_temporary_name_another_process_holds(tmp_path: Path, monkeypatch):
+    monkeypatch.setattr(durable, "_tmp_names", iter(range(2)))
+    held = tmp_path / f"{durable.TMP_PREFIX}{durable._tmp_tag}-0"
+    held.write_bytes(b"theirs")
+    durable.atomic_write(tmp_path / "a.bin", b"ours")
+    assert (tmp_path / "a.bin").read_bytes() == b"ours" and held.read_bytes() == b"theirs"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["a.bin", held.name])
+
+
 @pytest.mark.skipif(os.name == "nt", reason="directories cannot be fsynced on Windows")
 def test_atomic_write_fsyncs_the_file_and_then_its_directory(tmp_path: Path, monkeypatch):
     """The real os.fsync runs; the spy only records what each call was given."""

@@ -19,9 +19,8 @@ import json
 import logging
 import weakref
 from concurrent.futures import ThreadPoolExecutor
-from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
@@ -29,10 +28,11 @@ from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartException
 
 from server.api import imagecheck
-from server.api.deps import ClientAuth, existing_scene
+from server.api.deps import existing_scene, principal_of
 from server.api.errors import ApiError, responses
 from server.core.config import Settings
 from server.core.db import Database
+from server.core.security import Role
 from server.store import group_commit
 from server.store.blobs import blob_relpath, ensure_blob, put_blob
 from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, reserve_key
@@ -64,10 +64,30 @@ UPLOAD_BODY = {
     }
 }
 
-IdempotencyKeyHeader = Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, max_length=255)]
-MetadataHeader = Annotated[str | None, Header(
-    alias=METADATA_HEADER, max_length=MAX_METADATA_BYTES,
-    description="ImageMetadata as strict JSON (no NaN/Infinity); `null` or absent: no metadata")]
+# The route solves no FastAPI dependency (each node costs CPU on every upload, docs/input.md, "Seventh
+# pass"): it reads its principal from `AuthMiddleware`'s answer and its two headers itself, and declares
+# them here as FastAPI would from parameters (the same OpenAPI: tests/server/api/test_api_docs.py).
+HEADER_LIMITS = {IDEMPOTENCY_HEADER: 255, METADATA_HEADER: MAX_METADATA_BYTES}
+METADATA_DOC = "ImageMetadata as strict JSON (no NaN/Infinity); `null` or absent: no metadata"
+UPLOAD_PARAMETERS = [
+    {"name": "scene", "in": "path", "required": True, "schema": {"type": "string", "title": "Scene"}},
+    {"name": IDEMPOTENCY_HEADER, "in": "header", "required": False,
+     "schema": {"anyOf": [{"type": "string", "maxLength": 255}, {"type": "null"}], "title": IDEMPOTENCY_HEADER}},
+    {"name": METADATA_HEADER, "in": "header", "required": False, "description": METADATA_DOC,
+     "schema": {"anyOf": [{"type": "string", "maxLength": MAX_METADATA_BYTES}, {"type": "null"}],
+                "description": METADATA_DOC, "title": METADATA_HEADER}},
+]
+
+
+def upload_headers(request: Request) -> tuple[str | None, str | None]:
+    """(Idempotency-Key, metadata JSON) of an upload, each absent or within its length (422
+    `invalid_request` otherwise, worded as FastAPI's header validation words it)."""
+    values = {name: request.headers.get(name) for name in HEADER_LIMITS}
+    too_long = [f"header.{name}: String should have at most {limit} characters"
+                for name, limit in HEADER_LIMITS.items() if values[name] is not None and len(values[name]) > limit]
+    if too_long:
+        raise ApiError(422, "invalid_request", "; ".join(too_long))
+    return values[IDEMPOTENCY_HEADER], values[METADATA_HEADER]
 
 
 _known_scenes: weakref.WeakKeyDictionary[Database, set[str]] = weakref.WeakKeyDictionary()
@@ -83,9 +103,6 @@ async def upload_scene(scene: str, request: Request) -> str:
         await existing_scene(scene, db)
         known.add(scene)
     return scene
-
-
-UploadScene = Annotated[str, Depends(upload_scene)]
 
 
 def _no_constants(name: str):
@@ -153,15 +170,12 @@ def _check_and_write_blob(settings: Settings, data: bytes, info: imagecheck.Imag
                       width=info.width, height=info.height)
 
 
-async def _ensure_blob(settings: Settings, rel: str, data: bytes) -> None:
-    """`ensure_blob` after the row committed (docs/server.md, "Deleting a shared blob"): a local file that is
-    there costs one stat here; a rewrite, or a remote store's check, runs on the upload threads. A failure is
-    503 (the row stands; the same request again, answered as a duplicate, repairs the bytes)."""
-    store = blob_store(settings)
+def _ensure_blob(settings: Settings, rel: str, data: bytes) -> None:
+    """`ensure_blob` after the row committed (docs/server.md, "Deleting a shared blob"), on an upload thread:
+    a local file that is there costs one stat. A failure is 503 (the row stands; the same request again,
+    answered as a duplicate, repairs the bytes)."""
     try:
-        if store.local_path(rel) is not None and store.exists(rel):
-            return  # the common case: one stat, no thread hop
-        rewritten = await _in_thread(ensure_blob, store, rel, data)
+        rewritten = ensure_blob(blob_store(settings), rel, data)
     except Exception as e:  # the row is committed; the same request again repairs its bytes
         if is_disk_full(e):
             raise _storage_full(e) from e
@@ -202,18 +216,23 @@ def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: s
                   info: imagecheck.ImageInfo, meta: ImageMetadata,
                   key: tuple[str, str] | None) -> tuple[StoredBlob, ImageAccepted]:
     """On an upload thread: the blob (`_check_and_write_blob`), then its row and label job through the
-    group-commit writer, this thread waiting for the commit (one hop from the event loop for both: the
-    loop does not wake in between). ``key``: (principal, Idempotency-Key) reserved for this request."""
+    group-commit writer, this thread waiting for the commit, then `_ensure_blob` (one hop from the event
+    loop for all three: the loop does not wake in between). ``key``: (principal, Idempotency-Key) reserved
+    for this request."""
     blob = _check_and_write_blob(settings, data, info)
     idem = (IdempotentRequest(key[0], key[1], _fingerprint(scene, blob.sha256, meta), writer.owner)
             if key is not None else None)
     try:
-        return blob, writer.submit(lambda s: _store(scene, blob, meta, idem, s)).result()
+        answer = writer.submit(lambda s: _store(scene, blob, meta, idem, s)).result()
     except Exception as e:
         failed = _write_failed(e)
         if failed is e:
             raise
         raise failed from e
+    # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
+    # repairs a row whose earlier answer failed here)
+    _ensure_blob(settings, blob.blob_path, data)
+    return blob, answer
 
 
 def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
@@ -252,7 +271,8 @@ async def _read_upload(request: Request, media_type: str, metadata_header: str |
 
 
 @router.post("/scenes/{scene}/images", status_code=201, response_model=ImageAccepted,
-             responses=responses(401, 403, 404, 409, 413, 415, 422, 503, 507), openapi_extra=UPLOAD_BODY,
+             responses=responses(401, 403, 404, 409, 413, 415, 422, 503, 507),
+             openapi_extra={**UPLOAD_BODY, "parameters": UPLOAD_PARAMETERS, "security": [{"HTTPBearer": []}]},
              operation_id="uploadImage", summary="Upload one image (JPEG/PNG) to a scene's pool",
              description="Stores one image in the scene's pool for the teacher to label (client token). "
                          "Every check runs before anything is written; 201 means the bytes are fsynced and the "
@@ -260,10 +280,12 @@ async def _read_upload(request: Request, media_type: str, metadata_header: str |
                          f"`{IDEMPOTENCY_HEADER}` header makes a retry return the first answer, 409 while the "
                          "first is still in flight (a key whose server died is freed within "
                          "`idempotency_lease_s`); 507 when the server's disk is full.")
-async def upload_image(request: Request, principal: ClientAuth, scene: UploadScene,
-                       idempotency_key: IdempotencyKeyHeader = None, metadata_header: MetadataHeader = None):
-    # settings and database straight from the app state: each dependency node costs CPU on every upload
+async def upload_image(request: Request):
+    # no dependency to solve (UPLOAD_PARAMETERS): settings and database straight from the app state
     settings, db = request.app.state.settings, request.app.state.db
+    principal = principal_of(request, Role.client)
+    scene = await upload_scene(request.path_params["scene"], request)
+    idempotency_key, metadata_header = upload_headers(request)
     media_type = _media_type(request.headers.get("content-type"))
     if media_type not in (*RAW_TYPES, "multipart/form-data"):
         raise ApiError(415, "unsupported_media_type",
@@ -292,7 +314,7 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
                                f"Idempotency-Key {idempotency_key!r} was used for a different request")
             stored_as = imagecheck.sniff(data)  # the stored blob's type (the declared one is not fingerprinted)
             if (previous.status_code or 201) == 201 and stored_as is not None:  # a 503 below may have preceded
-                await _ensure_blob(settings, blob_relpath(sha, stored_as), data)
+                await _in_thread(_ensure_blob, settings, blob_relpath(sha, stored_as), data)
             return JSONResponse(previous.response, status_code=previous.status_code or 201)
         try:
             info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
@@ -301,9 +323,6 @@ async def upload_image(request: Request, principal: ClientAuth, scene: UploadSce
         blob, answer = await _in_thread(_store_upload, settings, writer, scene, data, info, meta,
                                         (principal, idempotency_key) if reserved else None)
         reserved = False  # the key row now holds the answer
-        # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
-        # repairs a row whose earlier answer failed here)
-        await _ensure_blob(settings, blob.blob_path, data)
         logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, info.content_type,
                     info.width, info.height, len(data), ", duplicate" if answer.duplicate else "")
         return JSONResponse(answer.model_dump(), status_code=201)

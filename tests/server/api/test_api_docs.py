@@ -5,8 +5,14 @@ from __future__ import annotations
 import logging
 import re
 from html.parser import HTMLParser
+from typing import Annotated
 
 import pytest
+from fastapi import FastAPI, Header
+
+from server.api.deps import ClientAuth
+from server.api.routes.images import METADATA_DOC
+from shared.schemas import IDEMPOTENCY_HEADER, MAX_METADATA_BYTES, METADATA_HEADER
 
 # the operation id of every route: what generated clients name their methods
 OPERATION_IDS = {
@@ -39,6 +45,23 @@ def test_every_route_has_its_explicit_camel_case_operation_id(client):
     found = {(method, path): op["operationId"] for method, path, op in operations(spec)}
     assert found == OPERATION_IDS
     assert all(re.fullmatch(r"[a-z]+[A-Za-z]*", op_id) for op_id in found.values())
+
+
+def test_the_upload_route_declares_its_parameters_as_fastapi_would_derive_them(client):
+    """The upload route solves no dependency (its hot path): what it declares by hand is what these
+    parameters would generate."""
+    reference = FastAPI()
+
+    @reference.post("/v1/scenes/{scene}/images")
+    async def upload(scene: str, _: ClientAuth,
+                     key: Annotated[str | None, Header(alias=IDEMPOTENCY_HEADER, max_length=255)] = None,
+                     meta: Annotated[str | None, Header(alias=METADATA_HEADER, max_length=MAX_METADATA_BYTES,
+                                                        description=METADATA_DOC)] = None): ...
+
+    expected = reference.openapi()["paths"]["/v1/scenes/{scene}/images"]["post"]
+    actual = client.get("/openapi.json").json()["paths"]["/v1/scenes/{scene}/images"]["post"]
+    assert actual["parameters"] == expected["parameters"]
+    assert actual["security"] == expected["security"] == [{"HTTPBearer": []}]
 
 
 def test_every_route_has_a_summary_and_a_description(client):

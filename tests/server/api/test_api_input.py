@@ -138,6 +138,15 @@ def test_metadata_over_the_bound_is_422(client, db, settings, jpeg):
     assert stored(db, settings) == (0, 0)
 
 
+@pytest.mark.parametrize(("header", "limit"), [("Idempotency-Key", 255), ("X-Condo-Metadata", 16384)])
+def test_a_header_over_its_documented_length_is_422_and_stores_nothing(client, db, settings, jpeg, header, limit):
+    r = client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg",
+                                                header: "k" * (limit + 1)})
+    assert_error(r, 422, "invalid_request")
+    assert f"header.{header}" in r.json()["detail"]
+    assert stored(db, settings) == (0, 0)
+
+
 def test_metadata_null_means_none(client, jpeg):
     r = client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg",
                                                 "X-Condo-Metadata": "null"})
