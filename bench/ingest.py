@@ -290,7 +290,7 @@ def run(conf: dict | None = None) -> dict:
 
 
 def command(clients: int = typer.Option(default_conf["clients"], help="concurrent clients"),
-            seconds: float = typer.Option(default_conf["seconds"], help="load duration per server (s)"),
+            seconds: float = typer.Option(default_conf["seconds"], help="duration of each load segment (s)"),
             workers: int = typer.Option(default_conf["workers"], help="server processes of both servers"),
             keyed: bool = typer.Option(True, "--keys/--no-keys", help="send an Idempotency-Key with each upload, "
                                        "as the SDK does (--no-keys: what the key's reservation costs)"),

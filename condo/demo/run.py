@@ -53,8 +53,9 @@ default_conf: dict[str, Any] = {
 
 QUICK: dict[str, Any] = {
     "preset": "smoke",  # 2 training scans + summer over-exposed + a short night scan, x 64 frames
-    # 250 iterations: not converged (3 minutes allow no more), so the round keeps the rounds' own lr 3e-4
-    "train": {"max_iters": 250, "backbone": "small"},  # its table was measured with `small`
+    # 500 iterations: not converged, so the round keeps the rounds' own lr 3e-4; 250 were knife-edge (on an
+    # AVX-512 VM the seed-0 round regressed validation 0.84 -> 2.16 m, seed 1's raised the inference error)
+    "train": {"max_iters": 500, "backbone": "small"},  # its table was measured with `small`
     "round": {"lr": 3e-4},
     "reveal": 1,  # the summer scan only: one round
 }
