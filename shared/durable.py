@@ -179,7 +179,7 @@ def _create_tmp(directory: str) -> tuple[int, str]:
     while True:
         tmp = os.path.join(directory, f"{TMP_PREFIX}{_tmp_tag}-{next(_tmp_names)}")
         try:
-            return os.open(tmp, _TMP_FLAGS, 0o644), tmp
+            return os.open(tmp, _TMP_FLAGS, 0o600), tmp  # the mode `mkstemp` gives `atomic_open`
         except FileExistsError:  # a forked copy of this process took the name
             continue
 

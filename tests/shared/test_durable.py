@@ -63,6 +63,14 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_removes_the_temporary_one(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin"]
 
 
+@pytest.mark.skipif(os.name == "nt", reason="POSIX modes")
+def test_atomic_write_and_atomic_open_make_files_of_the_same_mode(tmp_path: Path):
+    durable.atomic_write(tmp_path / "a.bin", b"a")
+    with durable.atomic_open(tmp_path / "b.bin") as f:
+        f.write(b"b")
+    assert stat.S_IMODE((tmp_path / "a.bin").stat().st_mode) == stat.S_IMODE((tmp_path / "b.bin").stat().st_mode)
+
+
 def test_atomic_write_skips_a_temporary_name_another_process_holds(tmp_path: Path, monkeypatch):
     monkeypatch.setattr(durable, "_tmp_names", iter(range(2)))
     held = tmp_path / f"{durable.TMP_PREFIX}{durable._tmp_tag}-0"
