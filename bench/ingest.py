@@ -40,6 +40,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -98,6 +99,7 @@ class Load:
 
     requests: int = 0
     acknowledged: int = 0
+    duplicates: int = 0  # acknowledged as a duplicate of stored bytes: the server's shortcut, not a new upload
     errors: dict[str, int] = field(default_factory=dict)
     seconds: float = 0.0
     latencies_ms: list[float] = field(default_factory=list, repr=False)
@@ -109,19 +111,23 @@ class Load:
         def p(q: float) -> float | None:
             return lat[min(len(lat) - 1, int(q * len(lat)))] if lat else None
 
-        return {"requests": self.requests, "acknowledged": self.acknowledged, "errors": self.errors,
+        return {"requests": self.requests, "acknowledged": self.acknowledged, "duplicates": self.duplicates,
+                "errors": self.errors,
                 "seconds": round(self.seconds, 2), "per_s": round(self.acknowledged / self.seconds, 1),
                 "p50_ms": p(0.50) and round(p(0.50), 1), "p99_ms": p(0.99) and round(p(0.99), 1),
                 "mean_ms": round(statistics.fmean(lat), 1) if lat else None}
 
 
 def drive(url: str, token: str, clients: int, seconds: float, jpeg: bytes, path: str = f"/v1/scenes/{SCENE}/images",
-          stop: threading.Event | None = None, backoff_s: float = 0.05, keyed: bool = True) -> Load:
+          stop: threading.Event | None = None, backoff_s: float = 0.05, keyed: bool = True,
+          counter: Iterator[int] | None = None) -> Load:
     """K threads posting distinct JPEGs (with Idempotency-Key and metadata, as the SDK does) until the
     deadline (or ``stop``); transport errors are counted, not raised (a killed server is expected), and
     the client waits ``backoff_s`` before its next try (as the SDK backs off), so a restarting server is
-    not met by a busy loop."""
-    load, lock, counter = Load(), threading.Lock(), itertools.count()
+    not met by a busy loop. ``counter`` numbers the bodies: pass one counter to every load on a server
+    (a fresh one per call repeats the bodies of the call before, which the server answers as duplicates)."""
+    load, lock = Load(), threading.Lock()
+    counter = counter if counter is not None else itertools.count()
     stop = stop or threading.Event()
     deadline = time.monotonic() + seconds
 
@@ -144,7 +150,9 @@ def drive(url: str, token: str, clients: int, seconds: float, jpeg: bytes, path:
                     if outcome == 201:
                         load.acknowledged += 1
                         load.latencies_ms.append(ms)
-                        load.acked.append({**r.json(), "sent_sha256": hashlib.sha256(body).hexdigest()})
+                        answer = r.json()
+                        load.duplicates += bool(answer.get("duplicate"))
+                        load.acked.append({**answer, "sent_sha256": hashlib.sha256(body).hexdigest()})
                     else:
                         load.errors[str(outcome)] = load.errors.get(str(outcome), 0) + 1
                 if isinstance(outcome, str):
@@ -228,6 +236,7 @@ def _pooled(loads: list[Load]) -> Load:
     for load in loads:
         out.requests += load.requests
         out.acknowledged += load.acknowledged
+        out.duplicates += load.duplicates
         out.seconds += load.seconds
         out.latencies_ms += load.latencies_ms
         for k, v in load.errors.items():
@@ -247,6 +256,7 @@ def run(conf: dict | None = None) -> dict:
     loads: dict[str, list[Load]] = {"bare": [], "real": []}
     cpu = {"bare": 0.0, "real": 0.0}
     procs: dict[str, tuple[subprocess.Popen, str]] = {}
+    bodies = itertools.count()  # one numbering for the whole run: no body is sent twice (no duplicate shortcut)
     with tempfile.TemporaryDirectory(prefix="condo-bench-ingest-") as tmp:
         data_dir = Path(tmp) / "data"
         prepare_data_dir(data_dir)
@@ -257,13 +267,13 @@ def run(conf: dict | None = None) -> dict:
                 wait_up(procs[kind][1], procs[kind][0])
                 # warm-up, not counted: every worker process started and imported, caches filled
                 drive(procs[kind][1], token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path,
-                      keyed=conf["keyed"])
+                      keyed=conf["keyed"], counter=bodies)
             for _ in range(conf["repeat"]):
                 for kind in ("bare", "real"):
                     proc, url = procs[kind]
                     cpu0 = cpu_seconds(proc.pid)
                     loads[kind].append(drive(url, token, conf["clients"], conf["seconds"], jpeg, path,
-                                             keyed=conf["keyed"]))
+                                             keyed=conf["keyed"], counter=bodies))
                     cpu[kind] += cpu_seconds(proc.pid) - cpu0
         finally:  # SIGINT: uvicorn re-raises the signal it caught, and cProfile dumps on KeyboardInterrupt
             for proc, _ in procs.values():

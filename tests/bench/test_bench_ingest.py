@@ -46,6 +46,7 @@ def test_bench_ingest_alternates_segments_and_reports_the_median_pair():
     assert len(report["pairs"]) == 3 and report["ratio"] == sorted(report["pairs"])[1]
     assert report["pooled_ratio"] == round(report["real"]["per_s"] / report["bare"]["per_s"], 3)
     assert report["bare"]["seconds"] >= 1.5 and report["real"]["seconds"] >= 1.5  # three segments pooled
+    assert report["real"]["duplicates"] == 0  # every body new to the server: no segment repeats another's
 
 
 def test_bench_ingest_refuses_a_repeat_below_one():
