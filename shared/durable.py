@@ -192,7 +192,7 @@ def atomic_write(path: Path, data: bytes, sync: bool = True) -> None:
     fd, tmp = _create_tmp(directory)
     try:
         try:
-            view = memoryview(data)
+            view = memoryview(data).cast("B")  # sliced by byte, whatever the buffer's item size
             while view:
                 view = view[os.write(fd, view):]
             if sync:

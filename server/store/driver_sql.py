@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import Executable
 from sqlalchemy.engine import Dialect
@@ -31,10 +31,17 @@ from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
 
+class Executed(NamedTuple):
+    """What one execution gave: its first row (a RETURNING clause or a SELECT; None if none) and the rows
+    it changed (the cursor is closed)."""
+
+    row: tuple | None
+    rowcount: int
+
+
 @dataclass(frozen=True)
 class DriverStatement:
-    """One statement for one dialect: ``execute(session, params)`` returns the DBAPI cursor (``rowcount``,
-    ``fetchone()`` of a RETURNING clause)."""
+    """One statement for one dialect: ``execute(session, params) -> Executed``."""
 
     sql: str
     dialect: Dialect
@@ -54,10 +61,12 @@ class DriverStatement:
         cursor = session.connection().connection.cursor()  # the session's DBAPI connection, in its transaction
         try:
             cursor.execute(self.sql, args)
+            return Executed(cursor.fetchone() if cursor.description is not None else None, cursor.rowcount)
         except self.dialect.loaded_dbapi.Error as e:
             raise DBAPIError.instance(self.sql, args, e, self.dialect.loaded_dbapi.Error,
                                       dialect=self.dialect) from e
-        return cursor
+        finally:
+            cursor.close()
 
 
 def prepare(statement: Executable, dialect: Dialect, keys: list[str]) -> DriverStatement:

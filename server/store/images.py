@@ -54,13 +54,13 @@ def create_upload(session: Session, scene: str, blob: StoredBlob, meta: ImageMet
     row = sql.insert_image.execute(session, {
         "scene": scene, "sha256": blob.sha256, "blob_path": blob.blob_path, "content_type": blob.content_type,
         "bytes": blob.size, "width": blob.width, "height": blob.height, "client_id": meta.client_id,
-        "metadata": meta.model_dump(mode="json", exclude_none=True)}).fetchone()  # `metadata`: `Image.meta`
+        "metadata": meta.model_dump(mode="json", exclude_none=True)}).row  # `metadata`: `Image.meta`
     if row is not None:
         image_id = row[0]
         sql.insert_job.execute(session, {"kind": LABEL_JOB, "scene": scene, "image_id": image_id})
         answer = ImageAccepted(id=image_id, scene=scene, sha256=blob.sha256, status=PENDING, duplicate=False)
     else:
-        existing_id, status = sql.find_image.execute(session, {"b_scene": scene, "b_sha256": blob.sha256}).fetchone()
+        existing_id, status = sql.find_image.execute(session, {"b_scene": scene, "b_sha256": blob.sha256}).row
         answer = ImageAccepted(id=existing_id, scene=scene, sha256=blob.sha256, status=status, duplicate=True)
     if idempotency is not None:
         answered = sql.answer_key.execute(session, {

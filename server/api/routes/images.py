@@ -214,11 +214,12 @@ async def _write(writer: group_commit.GroupWriter, fn):
 
 def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: str, data: bytes,
                   info: imagecheck.ImageInfo, meta: ImageMetadata,
-                  key: tuple[str, str] | None) -> tuple[StoredBlob, ImageAccepted]:
+                  key: tuple[str, str] | None) -> tuple[StoredBlob, ImageAccepted, ApiError | None]:
     """On an upload thread: the blob (`_check_and_write_blob`), then its row and label job through the
     group-commit writer, this thread waiting for the commit, then `_ensure_blob` (one hop from the event
     loop for all three: the loop does not wake in between). ``key``: (principal, Idempotency-Key) reserved
-    for this request."""
+    for this request. Its third value: `_ensure_blob`'s failure, returned, not raised, because the row (and
+    the key's answer) committed: the route must not free the key."""
     blob = _check_and_write_blob(settings, data, info)
     idem = (IdempotentRequest(key[0], key[1], _fingerprint(scene, blob.sha256, meta), writer.owner)
             if key is not None else None)
@@ -231,8 +232,11 @@ def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: s
         raise failed from e
     # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
     # repairs a row whose earlier answer failed here)
-    _ensure_blob(settings, blob.blob_path, data)
-    return blob, answer
+    try:
+        _ensure_blob(settings, blob.blob_path, data)
+    except ApiError as e:
+        return blob, answer, e
+    return blob, answer, None
 
 
 def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
@@ -320,9 +324,11 @@ async def upload_image(request: Request):
             info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
         except imagecheck.InvalidImage as e:
             raise ApiError(422, e.error, str(e)) from e
-        blob, answer = await _in_thread(_store_upload, settings, writer, scene, data, info, meta,
-                                        (principal, idempotency_key) if reserved else None)
+        blob, answer, failed = await _in_thread(_store_upload, settings, writer, scene, data, info, meta,
+                                                (principal, idempotency_key) if reserved else None)
         reserved = False  # the key row now holds the answer
+        if failed is not None:
+            raise failed
         logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, info.content_type,
                     info.width, info.height, len(data), ", duplicate" if answer.duplicate else "")
         return JSONResponse(answer.model_dump(), status_code=201)

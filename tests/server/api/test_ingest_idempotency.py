@@ -140,3 +140,27 @@ async def test_concurrent_requests_with_one_key_never_500(live_server, db, jpeg)
     assert len({r.json()["id"] for r in answers if r.status_code == 201}) == 1
     with db.session() as s:
         assert s.scalar(select(func.count()).select_from(Image)) == 1
+
+
+def test_a_blob_check_failing_after_the_commit_is_503_keeps_the_answer_and_the_same_request_repairs(
+        client, db, settings, jpeg, monkeypatch, caplog):
+    """The row and the key's answer are committed before `ensure_blob` runs: its failure is a 503 that
+    frees no key, and the same request again replays the 201 and writes the bytes back."""
+    import server.api.routes.images as route
+
+    def failing(store, rel, data):
+        raise OSError(5, "Input/output error")
+
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "after-commit"}
+    monkeypatch.setattr(route, "ensure_blob", failing)
+    r = client.post(URL, content=jpeg, headers=headers)
+    assert r.status_code == 503 and r.json()["error"] == "storage_unavailable", r.text
+    assert _key(db, "after-commit").state != "in_flight"  # answered in the commit, not freed
+    assert "could not free" not in caplog.text
+    monkeypatch.undo()
+    with db.session() as s:
+        rel = s.scalars(select(Image.blob_path)).one()
+    (settings.blob_dir / rel).unlink()  # the bytes a concurrent eviction took
+    again = client.post(URL, content=jpeg, headers=headers)
+    assert again.status_code == 201, again.text
+    assert (settings.blob_dir / rel).read_bytes() == jpeg

@@ -66,8 +66,8 @@ def test_on_conflict_do_nothing_returns_the_new_id_then_none(db):
     row = {"scene": "s", "sha256": "ab" * 32, "blob_path": "ab/x.jpg", "content_type": "image/jpeg",
            "bytes": 10, "width": 4, "height": 3}
     with db.write() as s:
-        first = statement.execute(s, row).fetchone()
-        again = statement.execute(s, row).fetchone()
+        first = statement.execute(s, row).row
+        again = statement.execute(s, row).row
     assert first is not None and again is None
     with db.session() as s:
         assert s.scalars(select(Image.id)).all() == [first[0]]
