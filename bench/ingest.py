@@ -4,13 +4,13 @@ Both run as their own process on loopback (uvicorn, one worker): (a) `condo serv
 data dir with one registered scene, durability on (blob fsync + synchronous=FULL commit per upload);
 (b) `bare_app`, a pure ASGI app that reads the whole body and answers 201 with a small JSON. K client
 threads (one `httpx.Client` each) post real JPEG bodies for a bounded duration; every body is distinct (a
-JPEG comment segment carries a counter), so the server never takes its duplicate shortcut. Both servers
+JPEG comment segment carries a number no other body of this process has), so the server never takes its
+duplicate shortcut (``duplicates`` counts the 201s that say it did). Both servers
 are up side by side, each warmed up by a short load that is not counted (every uvicorn worker started,
 caches filled); then ``repeat`` load segments run on each in turn (bare, real, bare, real, ...), so a
 machine whose speed drifts (a shared VM) slows both alike. A pair's ratio is (a)'s acknowledged uploads
 per second over (b)'s in the segments next to each other; ``ratio`` is the median of the pairs', the
-summaries pool every segment of a server and ``pooled_ratio`` is theirs (the first pair, right after the
-warm-up, is the coldest: on a fresh database its real segment measured lowest). ``load`` is the machine's
+summaries pool every segment of a server and ``pooled_ratio`` is theirs. ``load`` is the machine's
 load average after the runs; ``cpu_ms`` is each server process's CPU time (user + system, all its threads,
 from ``/proc/PID/stat``) per acknowledged upload. Both servers run the same uvicorn configuration
 (`server_options`: httptools + uvloop when installed), so the ratio compares the application, not two HTTP
@@ -40,7 +40,6 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -87,6 +86,9 @@ def base_jpeg(width: int, height: int, seed: int = 0) -> bytes:
     return buf.tobytes()
 
 
+_bodies = itertools.count()  # the numbers of `distinct` bodies, shared by every load of this process
+
+
 def distinct(jpeg: bytes, n: int) -> bytes:
     """The same picture with a COM segment holding ``n``: new bytes (new sha256), still a valid JPEG."""
     text = f"condo-bench {n}".encode()
@@ -105,6 +107,10 @@ class Load:
     latencies_ms: list[float] = field(default_factory=list, repr=False)
     acked: list[dict] = field(default_factory=list, repr=False)  # the 201 bodies (+ the sent sha256)
 
+    @property
+    def per_s(self) -> float:
+        return self.acknowledged / self.seconds
+
     def summary(self) -> dict:
         lat = sorted(self.latencies_ms)
 
@@ -113,21 +119,19 @@ class Load:
 
         return {"requests": self.requests, "acknowledged": self.acknowledged, "duplicates": self.duplicates,
                 "errors": self.errors,
-                "seconds": round(self.seconds, 2), "per_s": round(self.acknowledged / self.seconds, 1),
+                "seconds": round(self.seconds, 2), "per_s": round(self.per_s, 1),
                 "p50_ms": p(0.50) and round(p(0.50), 1), "p99_ms": p(0.99) and round(p(0.99), 1),
                 "mean_ms": round(statistics.fmean(lat), 1) if lat else None}
 
 
 def drive(url: str, token: str, clients: int, seconds: float, jpeg: bytes, path: str = f"/v1/scenes/{SCENE}/images",
-          stop: threading.Event | None = None, backoff_s: float = 0.05, keyed: bool = True,
-          counter: Iterator[int] | None = None) -> Load:
+          stop: threading.Event | None = None, backoff_s: float = 0.05, keyed: bool = True) -> Load:
     """K threads posting distinct JPEGs (with Idempotency-Key and metadata, as the SDK does) until the
     deadline (or ``stop``); transport errors are counted, not raised (a killed server is expected), and
     the client waits ``backoff_s`` before its next try (as the SDK backs off), so a restarting server is
-    not met by a busy loop. ``counter`` numbers the bodies: pass one counter to every load on a server
-    (a fresh one per call repeats the bodies of the call before, which the server answers as duplicates)."""
+    not met by a busy loop. The bodies are numbered by `_bodies`, once per process: a load never repeats
+    an earlier load's bodies (which a server would answer as duplicates)."""
     load, lock = Load(), threading.Lock()
-    counter = counter if counter is not None else itertools.count()
     stop = stop or threading.Event()
     deadline = time.monotonic() + seconds
 
@@ -135,7 +139,7 @@ def drive(url: str, token: str, clients: int, seconds: float, jpeg: bytes, path:
         meta = json.dumps({"client_id": f"bench-{k}"})
         with httpx.Client(base_url=url, timeout=60) as http:
             while time.monotonic() < deadline and not stop.is_set():
-                body = distinct(jpeg, next(counter))
+                body = distinct(jpeg, next(_bodies))
                 headers = {"Authorization": f"Bearer {token}", "Content-Type": "image/jpeg",
                            "X-Condo-Metadata": meta} | ({"Idempotency-Key": uuid.uuid4().hex} if keyed else {})
                 start = time.perf_counter()
@@ -256,7 +260,6 @@ def run(conf: dict | None = None) -> dict:
     loads: dict[str, list[Load]] = {"bare": [], "real": []}
     cpu = {"bare": 0.0, "real": 0.0}
     procs: dict[str, tuple[subprocess.Popen, str]] = {}
-    bodies = itertools.count()  # one numbering for the whole run: no body is sent twice (no duplicate shortcut)
     with tempfile.TemporaryDirectory(prefix="condo-bench-ingest-") as tmp:
         data_dir = Path(tmp) / "data"
         prepare_data_dir(data_dir)
@@ -267,13 +270,13 @@ def run(conf: dict | None = None) -> dict:
                 wait_up(procs[kind][1], procs[kind][0])
                 # warm-up, not counted: every worker process started and imported, caches filled
                 drive(procs[kind][1], token, conf["clients"], min(1.0, conf["seconds"] / 4), jpeg, path,
-                      keyed=conf["keyed"], counter=bodies)
+                      keyed=conf["keyed"])
             for _ in range(conf["repeat"]):
                 for kind in ("bare", "real"):
                     proc, url = procs[kind]
                     cpu0 = cpu_seconds(proc.pid)
                     loads[kind].append(drive(url, token, conf["clients"], conf["seconds"], jpeg, path,
-                                             keyed=conf["keyed"], counter=bodies))
+                                             keyed=conf["keyed"]))
                     cpu[kind] += cpu_seconds(proc.pid) - cpu0
         finally:  # SIGINT: uvicorn re-raises the signal it caught, and cProfile dumps on KeyboardInterrupt
             for proc, _ in procs.values():
@@ -285,10 +288,10 @@ def run(conf: dict | None = None) -> dict:
         pooled = _pooled(loads[kind])
         results[kind] = pooled.summary()
         results[kind]["cpu_ms"] = round(1e3 * cpu[kind] / max(pooled.acknowledged, 1), 2)
-    pairs = [round((r.acknowledged / r.seconds) / max(b.acknowledged / b.seconds, 1e-9), 3)
+    pairs = [round(r.per_s / max(b.per_s, 1e-9), 3)
              for b, r in zip(loads["bare"], loads["real"], strict=True)]
     results["pairs"] = pairs
-    results["segments"] = {kind: [round(x.acknowledged / x.seconds, 1) for x in loads[kind]] for kind in loads}
+    results["segments"] = {kind: [round(x.per_s, 1) for x in loads[kind]] for kind in loads}
     results["ratio"] = statistics.median(pairs)
     results["pooled_ratio"] = round(results["real"]["per_s"] / max(results["bare"]["per_s"], 1e-9), 3)  # every segment
     results["load"] = [round(x, 2) for x in os.getloadavg()]  # 1/5/15-min load after the runs: how shared the CPU was
