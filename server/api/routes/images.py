@@ -12,6 +12,7 @@ written before every check passed. A full disk (blob or database) is 507 `insuff
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import contextvars
 import functools
 import hashlib
@@ -72,9 +73,10 @@ METADATA_DOC = "ImageMetadata as strict JSON (no NaN/Infinity); `null` or absent
 UPLOAD_PARAMETERS = [
     {"name": "scene", "in": "path", "required": True, "schema": {"type": "string", "title": "Scene"}},
     {"name": IDEMPOTENCY_HEADER, "in": "header", "required": False,
-     "schema": {"anyOf": [{"type": "string", "maxLength": 255}, {"type": "null"}], "title": IDEMPOTENCY_HEADER}},
+     "schema": {"anyOf": [{"type": "string", "maxLength": HEADER_LIMITS[IDEMPOTENCY_HEADER]}, {"type": "null"}],
+                "title": IDEMPOTENCY_HEADER}},
     {"name": METADATA_HEADER, "in": "header", "required": False, "description": METADATA_DOC,
-     "schema": {"anyOf": [{"type": "string", "maxLength": MAX_METADATA_BYTES}, {"type": "null"}],
+     "schema": {"anyOf": [{"type": "string", "maxLength": HEADER_LIMITS[METADATA_HEADER]}, {"type": "null"}],
                 "description": METADATA_DOC, "title": METADATA_HEADER}},
 ]
 
@@ -192,24 +194,23 @@ def _store(scene: str, blob: StoredBlob, meta: ImageMetadata, idem: IdempotentRe
     return create_upload(session, scene, blob, meta, idem)
 
 
-def _write_failed(e: Exception) -> Exception:
+@contextlib.contextmanager
+def _write_errors():
     """What a failed group-commit unit answers: 409 for a key taken over, 507 for a full disk, else itself."""
-    if isinstance(e, KeyTakenOver):  # our key looked dead and a retry took it: that retry answers, not we
-        return ApiError(409, "idempotency_in_flight", str(e))
-    if group_commit.is_disk_full(e) or is_disk_full(e):
-        return _storage_full(e)
-    return e
+    try:
+        yield
+    except KeyTakenOver as e:  # our key looked dead and a retry took it: that retry answers, not we
+        raise ApiError(409, "idempotency_in_flight", str(e)) from e
+    except Exception as e:
+        if group_commit.is_disk_full(e) or is_disk_full(e):
+            raise _storage_full(e) from e
+        raise
 
 
 async def _write(writer: group_commit.GroupWriter, fn):
     """Run ``fn(session)`` in the next group commit (awaited on the event loop)."""
-    try:
+    with _write_errors():
         return await writer.run(fn)
-    except Exception as e:
-        failed = _write_failed(e)
-        if failed is e:
-            raise
-        raise failed from e
 
 
 def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: str, data: bytes,
@@ -223,13 +224,8 @@ def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: s
     blob = _check_and_write_blob(settings, data, info)
     idem = (IdempotentRequest(key[0], key[1], _fingerprint(scene, blob.sha256, meta), writer.owner)
             if key is not None else None)
-    try:
+    with _write_errors():
         answer = writer.submit(lambda s: _store(scene, blob, meta, idem, s)).result()
-    except Exception as e:
-        failed = _write_failed(e)
-        if failed is e:
-            raise
-        raise failed from e
     # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
     # repairs a row whose earlier answer failed here)
     try:
