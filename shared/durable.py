@@ -149,12 +149,28 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+_tmp_names = itertools.count()
+_TMP_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+_tmp_tag = secrets.token_hex(4)  # this process's temporary names (O_EXCL decides; the tag avoids retries)
+
+
+def _create_tmp(directory: str, prefix: str = TMP_PREFIX) -> tuple[int, str]:
+    """A new, empty temporary file in ``directory`` (mode 0600, as `tempfile.mkstemp`): (descriptor, path).
+    Named by this process's tag and a counter, not `mkstemp`'s random letters (a cost on the upload path)."""
+    while True:
+        tmp = os.path.join(directory, f"{prefix}{_tmp_tag}-{next(_tmp_names)}")
+        try:
+            return os.open(tmp, _TMP_FLAGS, 0o600), tmp
+        except FileExistsError:  # a forked copy of this process took the name
+            continue
+
+
 @contextmanager
 def atomic_open(path: Path, prefix: str = TMP_PREFIX, sync: bool = True) -> Iterator[BinaryIO]:
     """``with atomic_open(p) as f: f.write(...)``: `p` gets all of it, durably, or keeps what it had.
     ``sync=False``: atomic but durable only after a later `sync_filesystem`."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix)
+    fd, tmp = _create_tmp(str(path.parent), prefix)
     try:
         with os.fdopen(fd, "wb") as f:
             yield f
@@ -167,21 +183,6 @@ def atomic_open(path: Path, prefix: str = TMP_PREFIX, sync: bool = True) -> Iter
         raise
     if sync:
         fsync_dir(path.parent)
-
-
-_tmp_names = itertools.count()
-_TMP_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
-_tmp_tag = secrets.token_hex(4)  # this process's temporary names (O_EXCL decides; the tag avoids retries)
-
-
-def _create_tmp(directory: str) -> tuple[int, str]:
-    """A new, empty temporary file in ``directory``: (descriptor, path)."""
-    while True:
-        tmp = os.path.join(directory, f"{TMP_PREFIX}{_tmp_tag}-{next(_tmp_names)}")
-        try:
-            return os.open(tmp, _TMP_FLAGS, 0o600), tmp  # the mode `mkstemp` gives `atomic_open`
-        except FileExistsError:  # a forked copy of this process took the name
-            continue
 
 
 def atomic_write(path: Path, data: bytes, sync: bool = True) -> None:
