@@ -148,15 +148,20 @@ def test_a_blob_check_failing_after_the_commit_is_503_keeps_the_answer_and_the_s
     frees no key, and the same request again replays the 201 and writes the bytes back."""
     import server.api.routes.images as route
 
+    route_drop_key = route.drop_key
+
     def failing(store, rel, data):
         raise OSError(5, "Input/output error")
 
     headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "after-commit"}
+    freed = []
     monkeypatch.setattr(route, "ensure_blob", failing)
+    monkeypatch.setattr(route, "drop_key", lambda *a, **k: freed.append(a) or route_drop_key(*a, **k))
     r = client.post(URL, content=jpeg, headers=headers)
     assert r.status_code == 503 and r.json()["error"] == "storage_unavailable", r.text
     assert _key(db, "after-commit").state != "in_flight"  # answered in the commit, not freed
     assert "could not free" not in caplog.text
+    assert freed == []  # the route did not try to free a key whose answer committed
     monkeypatch.undo()
     with db.session() as s:
         rel = s.scalars(select(Image.blob_path)).one()
