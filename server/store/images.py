@@ -20,7 +20,7 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import Session
 
 from server.store.driver_sql import DriverStatement, prepare
-from server.store.idempotency import ANSWERED, IN_FLIGHT, IdempotentRequest, KeyTakenOver
+from server.store.idempotency import ANSWERED, IN_FLIGHT, IdempotentRequest, KeyTakenOver, reserve_key
 from server.store.tables import LABEL_JOB, PENDING, IdempotencyKey, Image, Job
 from shared.schemas import ImageAccepted, ImageMetadata
 
@@ -69,6 +69,19 @@ def create_upload(session: Session, scene: str, blob: StoredBlob, meta: ImageMet
         if not answered:  # another instance took the key over (ours looked dead): roll this unit back
             raise KeyTakenOver(f"Idempotency-Key {idempotency.key!r} was taken over by another request")
     return answer
+
+
+def create_keyed_upload(session: Session, scene: str, blob: StoredBlob, meta: ImageMetadata,
+                        idempotency: IdempotentRequest, lease_s: float,
+                        stale_s: float) -> ImageAccepted | IdempotencyKey:
+    """Reserve the key and record the upload in one transaction (`create_upload` with the answer on the
+    key). For a request whose body came whole before its key was reserved: if the key has a row by now (a
+    request with the same key committed first), nothing is recorded and that row is returned, detached
+    (`reserve_key`: in flight, or answered), for the caller to answer 409 or replay."""
+    previous = reserve_key(session, idempotency.principal, idempotency.key, idempotency.owner, lease_s, stale_s)
+    if previous is not None:
+        return previous
+    return create_upload(session, scene, blob, meta, idempotency)
 
 
 @dataclass(frozen=True)

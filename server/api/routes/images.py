@@ -1,12 +1,20 @@
-"""`POST /v1/scenes/{scene}/images`: accept one image into a scene's pool.
+"""`POST /v1/scenes/{scene}/images`: accept one image into a scene's pool (reading the request:
+`server.api.upload_request`).
 
-Order of checks: auth (401/403, `AuthMiddleware`, before the body) -> scene
-(404) -> media type (415) -> idempotency key in flight (409) -> body
-(413, bounded while it streams) -> metadata and image (422) -> blob (`server.store.blobs.put_blob`: written
-and renamed, then made durable by a syncfs shared with the concurrent uploads, `shared.durable.GroupSync`)
--> image row + label job (`server.store.images.create_upload`, through the process's group-commit writer,
+Order of checks: auth (401/403, `AuthMiddleware`, before the body) -> scene (404) -> media type (415)
+-> idempotency key in flight (409) -> body (413, bounded while it streams) -> metadata and image (422)
+-> blob (`server.store.blobs.put_blob`: written and renamed, then made durable by a syncfs shared with
+the concurrent uploads, `shared.durable.GroupSync`) -> image row + label job
+(`server.store.images.create_upload`, through the process's group-commit writer,
 `server.store.group_commit`: committed with synchronous=FULL before the 201) -> 201. Nothing is
 written before every check passed. A full disk (blob or database) is 507 `insufficient_storage`.
+
+A keyed upload whose body came whole with its first message (most small uploads) is not reserved
+first: one read finds its key unused, and the key is reserved and answered in the row's own unit
+(`create_keyed_upload`), one commit instead of two (docs/input.md, "Eighth pass"). A key that has a row
+takes the reserving path above. Only a same-key request committing between that read and the unit
+(`create_keyed_upload` finds its row) is answered after the blob was written: 409 or 422 leaves the
+blob to `condo admin gc` (a replay's blob is its first request's).
 """
 
 from __future__ import annotations
@@ -23,74 +31,34 @@ from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
-from starlette.datastructures import UploadFile
-from starlette.exceptions import HTTPException
-from starlette.formparsers import MultiPartException
 
 from server.api import imagecheck
 from server.api.deps import existing_scene, principal_of
 from server.api.errors import ApiError, responses
+from server.api.upload_request import (
+    RAW_TYPES,
+    UPLOAD_BODY,
+    UPLOAD_PARAMETERS,
+    first_message,
+    media_type_of,
+    parse_metadata,
+    read_upload,
+    upload_headers,
+)
 from server.core.config import Settings
 from server.core.db import Database
 from server.core.security import Role
 from server.store import group_commit
 from server.store.blobs import blob_relpath, ensure_blob, put_blob
-from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, reserve_key
-from server.store.images import StoredBlob, create_upload
+from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, key_recorded, reserve_key
+from server.store.images import StoredBlob, create_keyed_upload, create_upload
 from server.store.objects import blob_store
+from server.store.tables import IdempotencyKey
 from shared.durable import is_disk_full
-from shared.schemas import IDEMPOTENCY_HEADER, MAX_METADATA_BYTES, METADATA_HEADER, ImageAccepted, ImageMetadata
+from shared.schemas import IDEMPOTENCY_HEADER, ImageAccepted, ImageMetadata
 
 logger = logging.getLogger(__name__)
 router = APIRouter()
-
-RAW_TYPES = (imagecheck.JPEG, imagecheck.PNG)
-UPLOAD_BODY = {
-    "requestBody": {
-        "required": True,
-        "description": f"raw JPEG/PNG bytes (metadata in the {METADATA_HEADER} header as ImageMetadata "
-                       "JSON), or multipart/form-data with a file part `image` and a text part `metadata`",
-        "content": {
-            imagecheck.JPEG: {"schema": {"type": "string", "format": "binary"}},
-            imagecheck.PNG: {"schema": {"type": "string", "format": "binary"}},
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object", "required": ["image"],
-                    "properties": {"image": {"type": "string", "format": "binary"},
-                                   "metadata": {"type": "string", "description": "ImageMetadata JSON"}}},
-                # an image part without a type (or application/octet-stream) is typed from its bytes
-                "encoding": {"image": {"contentType": "image/jpeg, image/png, application/octet-stream"}}},
-        },
-    }
-}
-
-# The route solves no FastAPI dependency (each node costs CPU on every upload, docs/input.md, "Seventh
-# pass"): it reads its principal from `AuthMiddleware`'s answer and its two headers itself, and declares
-# them here as FastAPI would from parameters (the same OpenAPI: tests/server/api/test_api_docs.py).
-HEADER_LIMITS = {IDEMPOTENCY_HEADER: 255, METADATA_HEADER: MAX_METADATA_BYTES}
-METADATA_DOC = "ImageMetadata as strict JSON (no NaN/Infinity); `null` or absent: no metadata"
-UPLOAD_PARAMETERS = [
-    {"name": "scene", "in": "path", "required": True, "schema": {"type": "string", "title": "Scene"}},
-    {"name": IDEMPOTENCY_HEADER, "in": "header", "required": False,
-     "schema": {"anyOf": [{"type": "string", "maxLength": HEADER_LIMITS[IDEMPOTENCY_HEADER]}, {"type": "null"}],
-                "title": IDEMPOTENCY_HEADER}},
-    {"name": METADATA_HEADER, "in": "header", "required": False, "description": METADATA_DOC,
-     "schema": {"anyOf": [{"type": "string", "maxLength": HEADER_LIMITS[METADATA_HEADER]}, {"type": "null"}],
-                "description": METADATA_DOC, "title": METADATA_HEADER}},
-]
-
-
-def upload_headers(request: Request) -> tuple[str | None, str | None]:
-    """(Idempotency-Key, metadata JSON) of an upload, each absent or within its length (422
-    `invalid_request` otherwise, worded as FastAPI's header validation words it)."""
-    values = {name: request.headers.get(name) for name in HEADER_LIMITS}
-    too_long = [f"header.{name}: String should have at most {limit} characters"
-                for name, limit in HEADER_LIMITS.items() if values[name] is not None and len(values[name]) > limit]
-    if too_long:
-        raise ApiError(422, "invalid_request", "; ".join(too_long))
-    return values[IDEMPOTENCY_HEADER], values[METADATA_HEADER]
-
 
 _known_scenes: weakref.WeakKeyDictionary[Database, set[str]] = weakref.WeakKeyDictionary()
 
@@ -105,35 +73,6 @@ async def upload_scene(scene: str, request: Request) -> str:
         await existing_scene(scene, db)
         known.add(scene)
     return scene
-
-
-def _no_constants(name: str):
-    raise ValueError(f"{name} is not JSON (strict JSON has no NaN or Infinity)")
-
-
-def parse_metadata(text: str | None) -> ImageMetadata:
-    """Strict JSON (RFC 8259: no NaN/Infinity), at most MAX_METADATA_BYTES, then ImageMetadata; 422."""
-    if text is None:
-        return ImageMetadata()
-    if len(text) > MAX_METADATA_BYTES:
-        raise ApiError(422, "invalid_metadata", f"metadata is over {MAX_METADATA_BYTES} bytes")
-    try:
-        value = json.loads(text, parse_constant=_no_constants)
-    except ValueError as e:
-        raise ApiError(422, "invalid_metadata", f"metadata is not strict JSON: {e}") from e
-    if value is None:
-        return ImageMetadata()
-    try:
-        return ImageMetadata.model_validate(value)
-    except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(p) for p in first.get("loc", ())) or "metadata"
-        raise ApiError(422, "invalid_metadata", f"metadata is not valid ImageMetadata JSON: "
-                       f"{where}: {first.get('msg')}") from e
-
-
-def _media_type(value: str | None) -> str:
-    return (value or "").split(";", 1)[0].strip().lower()
 
 
 def _storage_full(e: BaseException) -> ApiError:
@@ -188,12 +127,6 @@ def _ensure_blob(settings: Settings, rel: str, data: bytes) -> None:
         logger.warning("blob %s was deleted by a concurrent eviction as its row committed; written again", rel)
 
 
-def _store(scene: str, blob: StoredBlob, meta: ImageMetadata, idem: IdempotentRequest | None, session):
-    """One unit of a group commit (a concurrent upload of the same bytes on another backend is a
-    duplicate: `create_upload` inserts with ON CONFLICT DO NOTHING)."""
-    return create_upload(session, scene, blob, meta, idem)
-
-
 @contextlib.contextmanager
 def _write_errors():
     """What a failed group-commit unit answers: 409 for a key taken over, 507 for a full disk, else itself."""
@@ -213,19 +146,35 @@ async def _write(writer: group_commit.GroupWriter, fn):
         return await writer.run(fn)
 
 
+def _inspect(settings: Settings, data: bytes, declared: str) -> imagecheck.ImageInfo:
+    try:
+        return imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
+    except imagecheck.InvalidImage as e:
+        raise ApiError(422, e.error, str(e)) from e
+
+
 def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: str, data: bytes,
-                  info: imagecheck.ImageInfo, meta: ImageMetadata,
-                  key: tuple[str, str] | None) -> tuple[StoredBlob, ImageAccepted, ApiError | None]:
+                  info: imagecheck.ImageInfo, meta: ImageMetadata, key: tuple[str, str] | None,
+                  reserve: bool = False) -> tuple[StoredBlob, ImageAccepted | IdempotencyKey, ApiError | None]:
     """On an upload thread: the blob (`_check_and_write_blob`), then its row and label job through the
     group-commit writer, this thread waiting for the commit, then `_ensure_blob` (one hop from the event
-    loop for all three: the loop does not wake in between). ``key``: (principal, Idempotency-Key) reserved
-    for this request. Its third value: `_ensure_blob`'s failure, returned, not raised, because the row (and
-    the key's answer) committed: the route must not free the key."""
+    loop for all three: the loop does not wake in between). ``key``: (principal, Idempotency-Key), reserved
+    for this request already, or with ``reserve`` in the row's own unit (`create_keyed_upload`: the second
+    value is then the key's row if a request with that key came first). The third value: `_ensure_blob`'s
+    failure, returned, not raised, because the row (and the key's answer) committed: the route must not
+    free the key."""
     blob = _check_and_write_blob(settings, data, info)
     idem = (IdempotentRequest(key[0], key[1], _fingerprint(scene, blob.sha256, meta), writer.owner)
             if key is not None else None)
+    if reserve:
+        unit = functools.partial(create_keyed_upload, scene=scene, blob=blob, meta=meta, idempotency=idem,
+                                 lease_s=settings.idempotency_lease_s, stale_s=settings.idempotency_stale_s)
+    else:  # a concurrent upload of the same bytes on another backend is a duplicate (ON CONFLICT DO NOTHING)
+        unit = functools.partial(create_upload, scene=scene, blob=blob, meta=meta, idempotency=idem)
     with _write_errors():
-        answer = writer.submit(lambda s: _store(scene, blob, meta, idem, s)).result()
+        answer = writer.submit(unit).result()
+    if isinstance(answer, IdempotencyKey):  # nothing recorded: the key's first request answers
+        return blob, answer, None
     # a deleter of another row with these bytes may have raced our commit (a duplicate checks too: it
     # repairs a row whose earlier answer failed here)
     try:
@@ -235,39 +184,20 @@ def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: s
     return blob, answer, None
 
 
+def _store_whole(settings: Settings, writer: group_commit.GroupWriter, scene: str, data: bytes, declared: str,
+                 meta: ImageMetadata, key: tuple[str, str]):
+    """On an upload thread, for a keyed upload whose body came whole: None if the key has a row (the
+    reserving path answers it, `_upload`), else the image checked (422) and stored with its key reserved
+    and answered in the row's own unit, as `_store_upload` returns it."""
+    if key_recorded(writer.db.engine, *key):
+        return None
+    return _store_upload(settings, writer, scene, data, _inspect(settings, data, declared), meta, key, reserve=True)
+
+
 def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
     digest = hashlib.sha256(scene.encode() + b"\0" + bytes.fromhex(sha256_hex) + b"\0")
     digest.update(json.dumps(meta.model_dump(mode="json", exclude_none=True), sort_keys=True).encode())
     return digest.hexdigest()
-
-
-async def _read_upload(request: Request, media_type: str, metadata_header: str | None) -> tuple[bytes, str, str | None]:
-    """(bytes, declared image type, metadata JSON) from a raw or a multipart body."""
-    if media_type in RAW_TYPES:
-        return await request.body(), media_type, metadata_header
-    try:
-        form = await request.form(max_files=1, max_fields=1, max_part_size=MAX_METADATA_BYTES)
-    except MultiPartException as e:
-        raise ApiError(422, "invalid_multipart", f"malformed multipart body: {e.message}") from e
-    except HTTPException as e:  # Starlette turns MultiPartException (e.g. two files) into a 400 inside an app
-        raise ApiError(422, "invalid_multipart", f"malformed multipart body: {e.detail}") from e
-    try:
-        part = form.get("image")
-        if not isinstance(part, UploadFile):
-            raise ApiError(422, "missing_image", "multipart upload needs a file part named 'image'")
-        declared = _media_type(part.content_type)
-        data = await part.read()
-        if declared in ("", "application/octet-stream"):  # untyped part (the schema's encoding allows it)
-            declared = imagecheck.sniff(data) or imagecheck.JPEG  # not an image either way: 422 not_an_image
-        if declared not in RAW_TYPES:
-            raise ApiError(415, "unsupported_media_type",
-                           f"image part has type {declared}; send image/jpeg or image/png")
-        metadata = form.get("metadata")
-        if metadata is not None and not isinstance(metadata, str):
-            raise ApiError(422, "invalid_metadata", "the 'metadata' part must be text (ImageMetadata JSON)")
-        return data, declared, metadata if metadata is not None else metadata_header
-    finally:
-        await form.close()
 
 
 @router.post("/scenes/{scene}/images", status_code=201, response_model=ImageAccepted,
@@ -286,12 +216,54 @@ async def upload_image(request: Request):
     principal = principal_of(request, Role.client)
     scene = await upload_scene(request.path_params["scene"], request)
     idempotency_key, metadata_header = upload_headers(request)
-    media_type = _media_type(request.headers.get("content-type"))
+    media_type = media_type_of(request.headers.get("content-type"))
     if media_type not in (*RAW_TYPES, "multipart/form-data"):
         raise ApiError(415, "unsupported_media_type",
                        f"Content-Type {media_type or 'none'}: send image/jpeg, image/png or multipart/form-data")
-
     writer = group_commit.group_writer(db, {"lease_s": settings.idempotency_lease_s})
+    if idempotency_key is None:
+        return await _upload(request, settings, writer, scene, principal, None, media_type, metadata_header)
+    request, whole = await first_message(request)
+    if not whole:  # the body streams: reserve the key first, so a retry meanwhile gets 409
+        return await _upload(request, settings, writer, scene, principal, idempotency_key, media_type,
+                             metadata_header)
+    # the whole body is here: its key is reserved with its row, in one commit (docs/input.md, "Eighth pass")
+    data, declared, metadata_json = await read_upload(request, media_type, metadata_header)
+    meta = parse_metadata(metadata_json)
+    stored = await _in_thread(_store_whole, settings, writer, scene, data, declared, meta,
+                              (principal, idempotency_key))
+    if stored is None:  # the key has a row already: in flight (409) or answered (a replay)
+        return await _upload(request, settings, writer, scene, principal, idempotency_key, media_type,
+                             metadata_header, read=(data, declared, meta))
+    blob, answer, failed = stored
+    if isinstance(answer, IdempotencyKey):  # a request with this key committed after our first look
+        _check_retry(answer, scene, blob.sha256, meta, idempotency_key)
+        return JSONResponse(answer.response, status_code=answer.status_code or 201)
+    return _accepted(scene, blob, answer, failed)
+
+
+def _check_retry(previous: IdempotencyKey, scene: str, sha256_hex: str, meta: ImageMetadata, key: str) -> None:
+    """A request whose key has a row: 409 while that request is in flight, 422 if the row answered another
+    request; otherwise its answer is this request's answer."""
+    if previous.state == IN_FLIGHT:
+        raise ApiError(409, "idempotency_in_flight", f"a request with Idempotency-Key {key!r} is still being processed")
+    if previous.fingerprint != _fingerprint(scene, sha256_hex, meta):
+        raise ApiError(422, "idempotency_key_reused", f"Idempotency-Key {key!r} was used for a different request")
+
+
+def _accepted(scene: str, blob: StoredBlob, answer: ImageAccepted, failed: ApiError | None) -> JSONResponse:
+    if failed is not None:
+        raise failed
+    logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, blob.content_type,
+                blob.width, blob.height, blob.size, ", duplicate" if answer.duplicate else "")
+    return JSONResponse(answer.model_dump(), status_code=201)
+
+
+async def _upload(request: Request, settings: Settings, writer: group_commit.GroupWriter, scene: str,
+                  principal: str, idempotency_key: str | None, media_type: str, metadata_header: str | None,
+                  read: tuple[bytes, str, ImageMetadata] | None = None) -> JSONResponse:
+    """An upload whose key (if any) is reserved before its body is read (``read``: the body, already read,
+    of a request whose key has a row): 409 while another request holds it, the earlier answer replayed."""
     previous, held = None, False
     if idempotency_key is not None:
         previous = await _write(writer, functools.partial(
@@ -305,29 +277,23 @@ async def upload_image(request: Request):
         writer.hold(principal, idempotency_key)
         held = True
     try:
-        data, declared, metadata_json = await _read_upload(request, media_type, metadata_header)
-        meta = parse_metadata(metadata_json)
+        if read is None:
+            data, declared, metadata_json = await read_upload(request, media_type, metadata_header)
+            meta = parse_metadata(metadata_json)
+        else:
+            data, declared, meta = read
         if previous is not None:  # a retry of a request that has its answer: the same request, the same answer
             sha = hashlib.sha256(data).hexdigest()
-            if previous.fingerprint != _fingerprint(scene, sha, meta):
-                raise ApiError(422, "idempotency_key_reused",
-                               f"Idempotency-Key {idempotency_key!r} was used for a different request")
+            _check_retry(previous, scene, sha, meta, idempotency_key)
             stored_as = imagecheck.sniff(data)  # the stored blob's type (the declared one is not fingerprinted)
             if (previous.status_code or 201) == 201 and stored_as is not None:  # a 503 below may have preceded
                 await _in_thread(_ensure_blob, settings, blob_relpath(sha, stored_as), data)
             return JSONResponse(previous.response, status_code=previous.status_code or 201)
-        try:
-            info = imagecheck.inspect(data, declared, settings.max_image_pixels, settings.max_image_side)
-        except imagecheck.InvalidImage as e:
-            raise ApiError(422, e.error, str(e)) from e
+        info = _inspect(settings, data, declared)
         blob, answer, failed = await _in_thread(_store_upload, settings, writer, scene, data, info, meta,
                                                 (principal, idempotency_key) if reserved else None)
         reserved = False  # the key row now holds the answer
-        if failed is not None:
-            raise failed
-        logger.info("image %d for %s (%s, %dx%d, %d bytes%s)", answer.id, scene, info.content_type,
-                    info.width, info.height, len(data), ", duplicate" if answer.duplicate else "")
-        return JSONResponse(answer.model_dump(), status_code=201)
+        return _accepted(scene, blob, answer, failed)
     finally:
         if reserved:
             try:

@@ -11,7 +11,7 @@ import pytest
 from fastapi import FastAPI, Header
 
 from server.api.deps import ClientAuth
-from server.api.routes.images import METADATA_DOC
+from server.api.upload_request import METADATA_DOC
 from shared.schemas import IDEMPOTENCY_HEADER, MAX_METADATA_BYTES, METADATA_HEADER
 
 # the operation id of every route: what generated clients name their methods

@@ -11,9 +11,11 @@ import time
 import httpx
 import pytest
 from api_helpers import ADMIN, CLIENT, client_auth, free_port
-from sqlalchemy import func, select
+from sqlalchemy import event, func, select
 
 from condo.demo.services import REPO, service_env
+from server.core.security import principal_id
+from server.store.idempotency import reserve_key
 from server.store.tables import IdempotencyKey, Image
 
 URL = "/v1/scenes/lab/images"
@@ -169,3 +171,56 @@ def test_a_blob_check_failing_after_the_commit_is_503_keeps_the_answer_and_the_s
     again = client.post(URL, content=jpeg, headers=headers)
     assert again.status_code == 201, again.text
     assert (settings.blob_dir / rel).read_bytes() == jpeg
+
+
+# --- a body that came whole: its key is reserved with its row (docs/input.md, "Eighth pass") -----------
+
+
+def test_a_keyed_upload_whose_body_came_whole_commits_once(client, db, jpeg):
+    commits = []
+    event.listen(db.engine, "commit", lambda conn: commits.append(1))
+    r = client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg",
+                                                "Idempotency-Key": "whole"})
+    assert r.status_code == 201, r.text
+    assert len(commits) == 1  # the key's reservation, the image, its job and the answer: one transaction
+    key = _key(db, "whole")
+    assert (key.state, key.response) == ("done", r.json())
+
+
+def _race(monkeypatch):
+    """A same-key request commits between the route's first look at the key and its unit: the look sees
+    nothing, the unit finds the row."""
+    import server.api.routes.images as route
+    monkeypatch.setattr(route, "key_recorded", lambda *a: False)
+
+
+def test_a_same_key_request_that_committed_after_the_first_look_is_replayed(client, db, jpeg, monkeypatch):
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "raced"}
+    first = client.post(URL, content=jpeg, headers=headers)
+    _race(monkeypatch)
+    again = client.post(URL, content=jpeg, headers=headers)
+    assert first.status_code == again.status_code == 201 and again.json() == first.json()
+    with db.session() as s:
+        assert s.scalar(select(func.count()).select_from(Image)) == 1
+
+
+def test_a_raced_key_that_answered_another_request_is_422(client, db, jpeg, png, monkeypatch):
+    client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k"})
+    _race(monkeypatch)
+    r = client.post(URL, content=png, headers={**client_auth(), "Content-Type": "image/png", "Idempotency-Key": "k"})
+    assert r.status_code == 422 and r.json()["error"] == "idempotency_key_reused"
+    with db.session() as s:
+        assert s.scalar(select(func.count()).select_from(Image)) == 1
+
+
+def test_a_raced_key_still_in_flight_elsewhere_is_409(client, db, jpeg, monkeypatch):
+    with db.write() as s:
+        reserve_key(s, principal=principal_id(CLIENT), key="busy", owner="other-host:1:ab", lease_s=60,
+                    stale_s=300)
+    _race(monkeypatch)
+    r = client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg",
+                                                "Idempotency-Key": "busy"})
+    assert r.status_code == 409 and r.json()["error"] == "idempotency_in_flight"
+    assert _key(db, "busy").owner == "other-host:1:ab"
+    with db.session() as s:
+        assert s.scalar(select(func.count()).select_from(Image)) == 0

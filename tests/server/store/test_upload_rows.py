@@ -8,8 +8,8 @@ import datetime as dt
 
 from server.bootstrap import register_scene
 from server.core.db import Database
-from server.store.idempotency import ANSWERED, IdempotentRequest, reserve_key
-from server.store.images import StoredBlob, create_upload
+from server.store.idempotency import ANSWERED, IN_FLIGHT, IdempotentRequest, key_recorded, reserve_key
+from server.store.images import StoredBlob, create_keyed_upload, create_upload
 from server.store.tables import LABEL_JOB, PENDING, QUEUED, IdempotencyKey, Image, Job
 from shared.schemas import ImageMetadata
 
@@ -68,4 +68,47 @@ def test_a_reserved_key_has_no_answer_yet(db_url, tmp_path):
         key = s.get(IdempotencyKey, ("p1", "k2"))
     assert (key.state, key.response, key.fingerprint, key.status_code) == ("in_flight", None, None, None)
     assert key.created_at.tzinfo is not None
+    db.dispose()
+
+
+def test_a_key_reserved_with_its_row_is_answered_in_the_same_transaction(db_url, tmp_path):
+    db = _db(db_url, tmp_path)
+    with db.write() as s:
+        answer = create_keyed_upload(s, "lab", BLOB, META, IdempotentRequest("p1", "k3", "f" * 64, "host:1:ab"),
+                                     lease_s=6, stale_s=300)
+    with db.session() as s:
+        key, image = s.get(IdempotencyKey, ("p1", "k3")), s.get(Image, answer.id)
+    assert (key.state, key.status_code, key.fingerprint, key.owner) == (ANSWERED, 201, "f" * 64, "host:1:ab")
+    assert key.response == answer.model_dump() and image.sha256 == BLOB.sha256
+    db.dispose()
+
+
+def test_a_keyed_upload_whose_key_has_a_row_records_nothing_and_returns_the_row(db_url, tmp_path):
+    db = _db(db_url, tmp_path)
+    other = StoredBlob(sha256="cd" * 32, blob_path="cd/cd/" + "cd" * 32 + ".jpg", content_type="image/jpeg",
+                       size=99, width=320, height=240)
+    with db.write() as s:
+        reserve_key(s, principal="p1", key="held", owner="host:2:cd", lease_s=6, stale_s=300)
+        first = create_keyed_upload(s, "lab", BLOB, META, IdempotentRequest("p1", "done", "f" * 64, "host:1:ab"),
+                                    lease_s=6, stale_s=300)
+    with db.write() as s:
+        held = create_keyed_upload(s, "lab", other, META, IdempotentRequest("p1", "held", "e" * 64, "host:1:ab"),
+                                   lease_s=6, stale_s=300)
+        done = create_keyed_upload(s, "lab", other, META, IdempotentRequest("p1", "done", "e" * 64, "host:1:ab"),
+                                   lease_s=6, stale_s=300)
+    assert isinstance(held, IdempotencyKey) and (held.state, held.owner) == (IN_FLIGHT, "host:2:cd")
+    assert isinstance(done, IdempotencyKey) and (done.state, done.fingerprint) == (ANSWERED, "f" * 64)
+    assert done.response == first.model_dump()
+    with db.session() as s:
+        assert [i.sha256 for i in s.query(Image)] == [BLOB.sha256] and s.query(Job).count() == 1
+    db.dispose()
+
+
+def test_key_recorded_sees_a_reserved_key_and_no_other(db_url, tmp_path):
+    db = _db(db_url, tmp_path)
+    assert not key_recorded(db.engine, "p1", "k4")
+    with db.write() as s:
+        reserve_key(s, principal="p1", key="k4", owner="host:1:ab", lease_s=6, stale_s=300)
+    assert key_recorded(db.engine, "p1", "k4")
+    assert not key_recorded(db.engine, "p2", "k4")  # keys are scoped per principal
     db.dispose()
