@@ -50,12 +50,7 @@ class DriverStatement:
     processors: Mapping[str, Callable[[Any], Any]]  # bind name -> bind processor (only those that have one)
     defaults: Mapping[str, Callable[[], Any]]  # bind name -> its Python-side default or literal, when not given
 
-    def execute(self, session: Session, params: Mapping[str, Any]) -> Executed:
-        """Run on the session's DBAPI connection, in its transaction (and savepoints)."""
-        return self.run(session.connection().connection, params)
-
-    def run(self, dbapi_connection, params: Mapping[str, Any]) -> Executed:
-        """Run on a DBAPI connection (a session's, or one checked out of the pool for a lone read)."""
+    def execute(self, session: Session, params: Mapping[str, Any]):
         values = {}
         for name in self.names:
             value = params[name] if name in params else self.defaults[name]()
@@ -63,7 +58,7 @@ class DriverStatement:
             values[name] = processor(value) if processor is not None else value
         args = ([values[n] for n in self.names] if self.dialect.positional
                 else {self.keys[n]: v for n, v in values.items()})
-        cursor = dbapi_connection.cursor()
+        cursor = session.connection().connection.cursor()  # the session's DBAPI connection, in its transaction
         try:
             cursor.execute(self.sql, args)
             return Executed(cursor.fetchone() if cursor.description is not None else None, cursor.rowcount)

@@ -3,9 +3,9 @@
 A key's life: `reserve_key` before the body is read (state ``in_flight``, owned by this server process) →
 `server.store.images.create_upload` stores the answer with the image (state ``done``, replayed to every
 retry) or `drop_key` frees it when the request was refused. A body that came whole with the request's
-first message has no streaming window for a retry to meet: when `key_recorded` finds no row, its key is
-reserved and answered in the image's own transaction (`server.store.images.create_keyed_upload`), one
-commit instead of two (docs/input.md, "Eighth pass").
+first message has no streaming window for a retry to meet: its key is reserved and answered in the
+image's own transaction (`server.store.images.create_keyed_upload`), one commit instead of two
+(docs/input.md, "Eighth pass").
 
 **Crashes.** A key records its ``owner`` (`instance_id`: host, pid and a boot nonce) and ``beat_at``,
 refreshed by the owner's `server.store.group_commit.GroupWriter` every ``lease_s / 3`` while the
@@ -28,9 +28,9 @@ import secrets
 import socket
 from dataclasses import dataclass
 
-from sqlalchemy import bindparam, delete, select, tuple_, update
+from sqlalchemy import delete, tuple_, update
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.engine import Dialect, Engine
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import Session
 
 from server.store.driver_sql import DriverStatement, prepare
@@ -70,25 +70,6 @@ def _reserve_statement(dialect: Dialect) -> DriverStatement:
     insert = (postgresql.insert if dialect.name == "postgresql" else sqlite.insert)(IdempotencyKey.__table__)
     return prepare(insert.on_conflict_do_nothing(), dialect,
                    ["principal", "key", "state", "owner", "beat_at", "created_at"])
-
-
-@functools.lru_cache(maxsize=32)
-def _recorded_statement(dialect: Dialect) -> DriverStatement:
-    keys = IdempotencyKey.__table__
-    return prepare(select(keys.c.state).where(keys.c.principal == bindparam("b_principal"),
-                                              keys.c.key == bindparam("b_key")), dialect, ["b_principal", "b_key"])
-
-
-def key_recorded(engine: Engine, principal: str, key: str) -> bool:
-    """Whether the key has a row (in flight or answered). One read on a pooled connection, outside any
-    session: SQLite reads in autocommit (no BEGIN), PostgreSQL's read transaction ends as the connection
-    goes back to the pool. A row committed after this read is met by the reservation itself."""
-    connection = engine.raw_connection()
-    try:
-        return _recorded_statement(engine.dialect).run(connection, {"b_principal": principal, "b_key": key}).row \
-            is not None
-    finally:
-        connection.close()
 
 
 def _abandoned(row: IdempotencyKey, now: dt.datetime, lease_s: float, stale_s: float) -> bool:

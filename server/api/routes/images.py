@@ -10,11 +10,11 @@ the concurrent uploads, `shared.durable.GroupSync`) -> image row + label job
 written before every check passed. A full disk (blob or database) is 507 `insufficient_storage`.
 
 A keyed upload whose body came whole with its first message (most small uploads) is not reserved
-first: one read finds its key unused, and the key is reserved and answered in the row's own unit
-(`create_keyed_upload`), one commit instead of two (docs/input.md, "Eighth pass"). A key that has a row
-takes the reserving path above. Only a same-key request committing between that read and the unit
-(`create_keyed_upload` finds its row) is answered after the blob was written: 409 or 422 leaves the
-blob to `condo admin gc` (a replay's blob is its first request's).
+first: its key is reserved and answered in the row's own unit (`create_keyed_upload`), one commit
+instead of two (docs/input.md, "Eighth pass"). If that unit finds the key in use (in flight: 409;
+answered: replayed, or 422 for another payload), the blob it wrote before is left unreferenced for
+`condo admin gc` (a replay's blob is its first request's own). A refused image (422) is answered by the
+reserving path, so a retry of an answered request is still replayed before its image is judged.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from server.core.db import Database
 from server.core.security import Role
 from server.store import group_commit
 from server.store.blobs import blob_relpath, ensure_blob, put_blob
-from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, key_recorded, reserve_key
+from server.store.idempotency import IN_FLIGHT, IdempotentRequest, KeyTakenOver, drop_key, reserve_key
 from server.store.images import StoredBlob, create_keyed_upload, create_upload
 from server.store.objects import blob_store
 from server.store.tables import IdempotencyKey
@@ -186,12 +186,17 @@ def _store_upload(settings: Settings, writer: group_commit.GroupWriter, scene: s
 
 def _store_whole(settings: Settings, writer: group_commit.GroupWriter, scene: str, data: bytes, declared: str,
                  meta: ImageMetadata, key: tuple[str, str]):
-    """On an upload thread, for a keyed upload whose body came whole: None if the key has a row (the
-    reserving path answers it, `_upload`), else the image checked (422) and stored with its key reserved
-    and answered in the row's own unit, as `_store_upload` returns it."""
-    if key_recorded(writer.db.engine, *key):
-        return None
-    return _store_upload(settings, writer, scene, data, _inspect(settings, data, declared), meta, key, reserve=True)
+    """On an upload thread, for a keyed upload whose body came whole: the image checked and stored with
+    its key reserved and answered in the row's own unit, as `_store_upload` returns it (the key's row
+    instead of an answer if the key was in use). None if the image is refused (422): the reserving path
+    answers it (`_upload`), so that a retry of an answered request is replayed before its image is judged."""
+    try:
+        info = _inspect(settings, data, declared)
+        return _store_upload(settings, writer, scene, data, info, meta, key, reserve=True)
+    except ApiError as e:
+        if e.status == 422:  # raised before anything was written: inspect and the decode check
+            return None
+        raise
 
 
 def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
@@ -232,11 +237,11 @@ async def upload_image(request: Request):
     meta = parse_metadata(metadata_json)
     stored = await _in_thread(_store_whole, settings, writer, scene, data, declared, meta,
                               (principal, idempotency_key))
-    if stored is None:  # the key has a row already: in flight (409) or answered (a replay)
+    if stored is None:  # a refused image: answered as with the key reserved first (a replay, or its 422)
         return await _upload(request, settings, writer, scene, principal, idempotency_key, media_type,
                              metadata_header, read=(data, declared, meta))
     blob, answer, failed = stored
-    if isinstance(answer, IdempotencyKey):  # a request with this key committed after our first look
+    if isinstance(answer, IdempotencyKey):  # the key was in use: its request answers (the blob is left to gc)
         _check_retry(answer, scene, blob.sha256, meta, idempotency_key)
         return JSONResponse(answer.response, status_code=answer.status_code or 201)
     return _accepted(scene, blob, answer, failed)

@@ -15,6 +15,7 @@ import pytest
 from api_helpers import client_auth, encode
 from sqlalchemy import func, select
 
+from server.store.gc import collect
 from server.store.tables import IdempotencyKey, Image, Job
 
 URL = "/v1/scenes/lab/images"
@@ -197,10 +198,14 @@ def test_same_key_again_with_another_declared_type_replays_the_answer(client, jp
     assert first.status_code == again.status_code == 201 and again.json() == first.json()
 
 
-def test_same_key_other_payload_is_422(client, db, settings, jpeg, png):
+def test_same_key_other_payload_is_422_and_records_nothing(client, db, settings, jpeg, png):
     client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k"})
     r = client.post(URL, content=png, headers={**client_auth(), "Content-Type": "image/png", "Idempotency-Key": "k"})
     assert_error(r, 422, "idempotency_key_reused")
+    # the key is reserved with the row (docs/input.md, "Eighth pass"): its blob was written before the
+    # unit found the key in use, no row references it, and gc collects it
+    assert stored(db, settings) == (1, 2)
+    collect(db, settings.model_copy(update={"gc_grace_s": 0}))
     assert stored(db, settings) == (1, 1)
 
 

@@ -187,37 +187,20 @@ def test_a_keyed_upload_whose_body_came_whole_commits_once(client, db, jpeg):
     assert (key.state, key.response) == ("done", r.json())
 
 
-def _race(monkeypatch):
-    """A same-key request commits between the route's first look at the key and its unit: the look sees
-    nothing, the unit finds the row."""
-    import server.api.routes.images as route
-    monkeypatch.setattr(route, "key_recorded", lambda *a: False)
-
-
-def test_a_same_key_request_that_committed_after_the_first_look_is_replayed(client, db, jpeg, monkeypatch):
-    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "raced"}
+def test_a_whole_body_retry_of_an_answered_request_is_replayed_from_its_unit(client, db, jpeg):
+    headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "again"}
     first = client.post(URL, content=jpeg, headers=headers)
-    _race(monkeypatch)
     again = client.post(URL, content=jpeg, headers=headers)
     assert first.status_code == again.status_code == 201 and again.json() == first.json()
+    assert again.json()["duplicate"] is False  # the first answer, not a duplicate of stored bytes
     with db.session() as s:
         assert s.scalar(select(func.count()).select_from(Image)) == 1
 
 
-def test_a_raced_key_that_answered_another_request_is_422(client, db, jpeg, png, monkeypatch):
-    client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "k"})
-    _race(monkeypatch)
-    r = client.post(URL, content=png, headers={**client_auth(), "Content-Type": "image/png", "Idempotency-Key": "k"})
-    assert r.status_code == 422 and r.json()["error"] == "idempotency_key_reused"
-    with db.session() as s:
-        assert s.scalar(select(func.count()).select_from(Image)) == 1
-
-
-def test_a_raced_key_still_in_flight_elsewhere_is_409(client, db, jpeg, monkeypatch):
+def test_a_whole_body_request_whose_key_is_in_flight_elsewhere_is_409(client, db, jpeg):
     with db.write() as s:
         reserve_key(s, principal=principal_id(CLIENT), key="busy", owner="other-host:1:ab", lease_s=60,
                     stale_s=300)
-    _race(monkeypatch)
     r = client.post(URL, content=jpeg, headers={**client_auth(), "Content-Type": "image/jpeg",
                                                 "Idempotency-Key": "busy"})
     assert r.status_code == 409 and r.json()["error"] == "idempotency_in_flight"

@@ -8,7 +8,7 @@ import datetime as dt
 
 from server.bootstrap import register_scene
 from server.core.db import Database
-from server.store.idempotency import ANSWERED, IN_FLIGHT, IdempotentRequest, key_recorded, reserve_key
+from server.store.idempotency import ANSWERED, IN_FLIGHT, IdempotentRequest, reserve_key
 from server.store.images import StoredBlob, create_keyed_upload, create_upload
 from server.store.tables import LABEL_JOB, PENDING, QUEUED, IdempotencyKey, Image, Job
 from shared.schemas import ImageMetadata
@@ -103,12 +103,3 @@ def test_a_keyed_upload_whose_key_has_a_row_records_nothing_and_returns_the_row(
         assert [i.sha256 for i in s.query(Image)] == [BLOB.sha256] and s.query(Job).count() == 1
     db.dispose()
 
-
-def test_key_recorded_sees_a_reserved_key_and_no_other(db_url, tmp_path):
-    db = _db(db_url, tmp_path)
-    assert not key_recorded(db.engine, "p1", "k4")
-    with db.write() as s:
-        reserve_key(s, principal="p1", key="k4", owner="host:1:ab", lease_s=6, stale_s=300)
-    assert key_recorded(db.engine, "p1", "k4")
-    assert not key_recorded(db.engine, "p2", "k4")  # keys are scoped per principal
-    db.dispose()
