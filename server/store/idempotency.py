@@ -1,6 +1,6 @@
 """Idempotency keys (draft-ietf-httpapi-idempotency-key-header), scoped per principal (a hash of the token).
 
-A key's life: `reserve_key` before the body is read (state ``in_flight``, owned by this server process) →
+A key's life: `reserve_key` before a streamed body is read (state ``in_flight``, owned by this server process) →
 `server.store.images.create_upload` stores the answer with the image (state ``done``, replayed to every
 retry) or `drop_key` frees it when the request was refused. A body that came whole with the request's
 first message has no streaming window for a retry to meet: its key is reserved and answered in the
@@ -84,12 +84,16 @@ def reserve_key(session: Session, principal: str, key: str, owner: str, lease_s:
     (the caller answers 409) or answered (the caller replays it). An in-flight key whose owner stopped
     beating ``lease_s`` ago belonged to a request that died: it is taken over (None)."""
     now = utcnow()
-    inserted = _reserve_statement(session.get_bind().dialect).execute(session, {
-        "principal": principal, "key": key, "state": IN_FLIGHT, "owner": owner, "beat_at": now, "created_at": now,
-    }).rowcount
-    if inserted:
-        return None
-    row = session.get(IdempotencyKey, (principal, key))
+    while True:
+        inserted = _reserve_statement(session.get_bind().dialect).execute(session, {
+            "principal": principal, "key": key, "state": IN_FLIGHT, "owner": owner, "beat_at": now,
+            "created_at": now}).rowcount
+        if inserted:
+            return None
+        row = session.get(IdempotencyKey, (principal, key))
+        if row is not None:
+            break
+        # freed between the conflict and the read (another host's `drop_key` under READ COMMITTED): again
     if row.state == IN_FLIGHT and _abandoned(row, now, lease_s, stale_s):
         # conditional on what was read: two retries racing for a stale key (READ COMMITTED) cannot both win
         taken = session.execute(update(IdempotencyKey).where(

@@ -10,7 +10,8 @@ from sqlalchemy import inspect, select, text
 from server.bootstrap import register_scene
 from server.core.db import Database, alembic_config, current_revision, head_revision
 from server.store import jobs
-from server.store.tables import LABEL_JOB, Job
+from server.store.idempotency import IN_FLIGHT, drop_key, reserve_key
+from server.store.tables import LABEL_JOB, IdempotencyKey, Job
 
 
 def test_the_migrations_run_on_postgres_down_and_up(pg_url):
@@ -87,3 +88,24 @@ def test_many_claimers_take_every_job_exactly_once(pg_db, tmp_path):
     for t in threads:
         t.join(60)
     assert len(taken) == 300 == len(set(taken))
+
+
+def test_a_key_freed_between_the_conflict_and_the_read_is_reserved_again(pg_db):
+    """READ COMMITTED: another host's `drop_key` can commit between the INSERT that met its row and the read
+    of that row; the reservation tries again instead of reading a row that is gone."""
+    with pg_db.write() as s:
+        reserve_key(s, principal="p-race", key="k", owner="other-host:1:cd", lease_s=60, stale_s=300)
+    with pg_db.write() as s:
+        get = s.get
+
+        def get_after_a_drop(entity, ident):  # the interleaving, made deterministic
+            s.get = get
+            with pg_db.write() as other:
+                drop_key(other, "p-race", "k")
+            return get(entity, ident)
+
+        s.get = get_after_a_drop
+        assert reserve_key(s, principal="p-race", key="k", owner="host:1:ab", lease_s=6, stale_s=300) is None
+    with pg_db.session() as s:
+        key = s.get(IdempotencyKey, ("p-race", "k"))
+    assert (key.state, key.owner) == (IN_FLIGHT, "host:1:ab")

@@ -7,14 +7,17 @@ Order of checks: auth (401/403, `AuthMiddleware`, before the body) -> scene (404
 the concurrent uploads, `shared.durable.GroupSync`) -> image row + label job
 (`server.store.images.create_upload`, through the process's group-commit writer,
 `server.store.group_commit`: committed with synchronous=FULL before the 201) -> 201. Nothing is
-written before every check passed. A full disk (blob or database) is 507 `insufficient_storage`.
+written before every check passed (but below: a key found in use by the unit of a whole body). A full
+disk (blob or database) is 507 `insufficient_storage`.
 
 A keyed upload whose body came whole with its first message (most small uploads) is not reserved
 first: its key is reserved and answered in the row's own unit (`create_keyed_upload`), one commit
 instead of two (docs/input.md, "Eighth pass"). If that unit finds the key in use (in flight: 409;
 answered: replayed, or 422 for another payload), the blob it wrote before is left unreferenced for
-`condo admin gc` (a replay's blob is its first request's own). A refused image (422) is answered by the
-reserving path, so a retry of an answered request is still replayed before its image is judged.
+`condo admin gc` (a replay's blob is its first request's own). So for such a request the body's and the
+metadata's checks (413, 415, 422) come before 409, and a retry meeting a key in flight costs a whole
+upload's work before its 409. A refused image (422) is answered by the reserving path, so a retry of an
+answered request is still replayed before its image is judged.
 """
 
 from __future__ import annotations
@@ -210,7 +213,8 @@ def _fingerprint(scene: str, sha256_hex: str, meta: ImageMetadata) -> str:
              openapi_extra={**UPLOAD_BODY, "parameters": UPLOAD_PARAMETERS, "security": [{"HTTPBearer": []}]},
              operation_id="uploadImage", summary="Upload one image (JPEG/PNG) to a scene's pool",
              description="Stores one image in the scene's pool for the teacher to label (client token). "
-                         "Every check runs before anything is written; 201 means the bytes are fsynced and the "
+                         "Every check runs before anything is written (a retry whose key turns out to be in use may "
+                         "leave its bytes for garbage collection); 201 means the bytes are fsynced and the "
                          "row committed. The same bytes twice give the same image id (`duplicate: true`); an "
                          f"`{IDEMPOTENCY_HEADER}` header makes a retry return the first answer, 409 while the "
                          "first is still in flight (a key whose server died is freed within "

@@ -16,6 +16,7 @@ from sqlalchemy import event, func, select
 from condo.demo.services import REPO, service_env
 from server.core.security import principal_id
 from server.store.idempotency import reserve_key
+from server.store.images import create_keyed_upload
 from server.store.tables import IdempotencyKey, Image
 
 URL = "/v1/scenes/lab/images"
@@ -187,17 +188,23 @@ def test_a_keyed_upload_whose_body_came_whole_commits_once(client, db, jpeg):
     assert (key.state, key.response) == ("done", r.json())
 
 
-def test_a_whole_body_retry_of_an_answered_request_is_replayed_from_its_unit(client, db, jpeg):
+def test_a_whole_body_retry_of_an_answered_request_is_replayed_from_its_unit(client, db, jpeg, monkeypatch):
+    import server.api.routes.images as route
+
+    units = []
+    monkeypatch.setattr(route, "create_keyed_upload",
+                        lambda *a, **k: units.append(1) or create_keyed_upload(*a, **k))
     headers = {**client_auth(), "Content-Type": "image/jpeg", "Idempotency-Key": "again"}
     first = client.post(URL, content=jpeg, headers=headers)
     again = client.post(URL, content=jpeg, headers=headers)
+    assert len(units) == 2  # both answered by the one-unit path, the retry by the key's row it found
     assert first.status_code == again.status_code == 201 and again.json() == first.json()
     assert again.json()["duplicate"] is False  # the first answer, not a duplicate of stored bytes
     with db.session() as s:
         assert s.scalar(select(func.count()).select_from(Image)) == 1
 
 
-def test_a_whole_body_request_whose_key_is_in_flight_elsewhere_is_409(client, db, jpeg):
+def test_a_whole_body_request_whose_key_is_in_flight_elsewhere_is_409(client, db, settings, jpeg):
     with db.write() as s:
         reserve_key(s, principal=principal_id(CLIENT), key="busy", owner="other-host:1:ab", lease_s=60,
                     stale_s=300)
@@ -207,3 +214,5 @@ def test_a_whole_body_request_whose_key_is_in_flight_elsewhere_is_409(client, db
     assert _key(db, "busy").owner == "other-host:1:ab"
     with db.session() as s:
         assert s.scalar(select(func.count()).select_from(Image)) == 0
+    # the unit found the key after the blob was written: no row references it (gc collects it)
+    assert sum(1 for p in settings.blob_dir.rglob("*") if p.is_file()) == 1

@@ -103,3 +103,4 @@ def test_a_keyed_upload_whose_key_has_a_row_records_nothing_and_returns_the_row(
         assert [i.sha256 for i in s.query(Image)] == [BLOB.sha256] and s.query(Job).count() == 1
     db.dispose()
 
+
