@@ -33,7 +33,8 @@ import weakref
 from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 
 from server.api import imagecheck
 from server.api.deps import existing_scene, principal_of
@@ -61,7 +62,24 @@ from shared.durable import is_disk_full
 from shared.schemas import IDEMPOTENCY_HEADER, ImageAccepted, ImageMetadata
 
 logger = logging.getLogger(__name__)
-router = APIRouter()
+
+
+class _RequestRoute(APIRoute):
+    """A route whose endpoint takes the `Request` alone and returns its `Response`: FastAPI's request
+    handler (dependency solving, body parsing, response validation: about 0.1 ms of the event loop per
+    upload, docs/input.md, "Eighth pass") is not run. Its OpenAPI comes from the route's arguments as for
+    any route (`UPLOAD_PARAMETERS`, `UPLOAD_BODY`); errors still reach the app's exception handlers."""
+
+    def get_route_handler(self):
+        endpoint = self.endpoint
+
+        async def handler(request: Request) -> Response:
+            return await endpoint(request)
+
+        return handler
+
+
+router = APIRouter(route_class=_RequestRoute)
 
 _known_scenes: weakref.WeakKeyDictionary[Database, set[str]] = weakref.WeakKeyDictionary()
 
