@@ -6,6 +6,7 @@ strings and from the real scene and version, so the 200 paths are exercised too.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -32,7 +33,9 @@ CLIENT, ADMIN = "fuzz-client", "fuzz-admin"
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance,
           response_headers_conformance]
 UPLOAD = "POST /v1/scenes/{scene}/images"
-MAX_EXAMPLES = 25  # per operation and token (the upload 4x): about 20 s for both tokens on 2 cores
+# per operation and token (the upload 4x): 25 takes about 20 s for both tokens on 2 cores; the README's
+# longer run sets CONDO_FUZZ_EXAMPLES
+MAX_EXAMPLES = int(os.environ.get("CONDO_FUZZ_EXAMPLES", "25"))
 
 JPEG = base_jpeg(64, 48, seed=1)
 
