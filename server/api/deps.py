@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
@@ -147,3 +147,9 @@ async def existing_scene(scene: str, db: DatabaseDep) -> Scene:
 
 
 SceneDep = Annotated[Scene, Depends(existing_scene)]
+
+# Row numbers in a path: a number past SQLite's INTEGER (and PostgreSQL's BIGINT) names no row, and
+# SQLite cannot even bind it (OverflowError, a 500): 422 instead, from the declared bound.
+MAX_ROW_NUMBER = 2**63 - 1
+VersionPath = Annotated[int, Path(ge=1, le=MAX_ROW_NUMBER, description="version number")]
+JobIdPath = Annotated[int, Path(ge=1, le=MAX_ROW_NUMBER, description="job id")]

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Path
+from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from server.api.deps import AdminAuth, DatabaseDep, SceneDep, SettingsDep
+from server.api.deps import AdminAuth, DatabaseDep, JobIdPath, SceneDep, SettingsDep, VersionPath
 from server.api.errors import ApiError, responses
 from server.core.config import Settings
 from server.core.db import Database, lock_scene
@@ -68,7 +66,7 @@ def _retry(db: Database, job_id: int) -> JobInfo:
              description="Re-queues a failed job with fresh attempts (admin token); a failed round job's "
                          "round row runs again on its frozen inputs. 404: no such job; 409: the job is not "
                          "failed, or its scene has another round queued or running.")
-async def retry_job(_: AdminAuth, job_id: Annotated[int, Path(ge=1)], db: DatabaseDep):
+async def retry_job(_: AdminAuth, job_id: JobIdPath, db: DatabaseDep):
     return await run_in_threadpool(_retry, db, job_id)
 
 
@@ -86,5 +84,5 @@ def _promote(db: Database, scene: str, version: int) -> ModelVersion:
              description="Moves the scene's `latest` alias to an existing version (admin token); clients "
                          "polling `latest` swap to it. Rounds train from the published version, and the next "
                          "publish still takes a new, higher number.")
-async def promote(_: AdminAuth, scene: SceneDep, version: Annotated[int, Path(ge=1)], db: DatabaseDep):
+async def promote(_: AdminAuth, scene: SceneDep, version: VersionPath, db: DatabaseDep):
     return await run_in_threadpool(_promote, db, scene.name, version)

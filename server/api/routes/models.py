@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Path
+from fastapi import APIRouter, Header
 from fastapi.concurrency import iterate_in_threadpool, run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 
-from server.api.deps import ClientAuth, DatabaseDep, SceneDep, SettingsDep
+from server.api.deps import ClientAuth, DatabaseDep, SceneDep, SettingsDep, VersionPath
 from server.api.errors import ApiError, responses
 from server.core.config import Settings
 from server.core.db import Database
@@ -114,7 +114,6 @@ async def _file_response(settings: Settings, row: ModelVersionRow, name: str, me
                              headers=headers)
 
 
-Version = Annotated[int, Path(ge=1, description="version number")]
 IfNoneMatch = Annotated[str | None, Header(alias="If-None-Match", description="an ETag this client holds")]
 OK_304 = {200: {"description": "the model"}, 304: {"description": "If-None-Match matched"}}
 FILE_304 = {304: {"description": "If-None-Match matched"}, **responses(401, 403, 404, 422)}
@@ -136,7 +135,7 @@ async def latest_model(_: ClientAuth, scene: SceneDep, db: DatabaseDep, settings
             summary="One version's metadata",
             description="Manifest, metrics, parent and the sha256 and size of each file of one published "
                         "version (client token); ETag and 304 as for `latest`.")
-async def model_version(version: Version, _: ClientAuth, scene: SceneDep, db: DatabaseDep, settings: SettingsDep,
+async def model_version(version: VersionPath, _: ClientAuth, scene: SceneDep, db: DatabaseDep, settings: SettingsDep,
                         if_none_match: IfNoneMatch = None):
     return _metadata_response(settings, await _version_or_404(db, scene.name, version), if_none_match)
 
@@ -149,7 +148,7 @@ async def model_version(version: Version, _: ClientAuth, scene: SceneDep, db: Da
             description="`weights.pt` of one version (client token), for the client's torch runtime. Verify "
                         "its sha256 against the version's metadata before loading; the file never changes, so "
                         "it is cacheable forever.")
-async def model_weights(version: Version, _: ClientAuth, scene: SceneDep, db: DatabaseDep, settings: SettingsDep,
+async def model_weights(version: VersionPath, _: ClientAuth, scene: SceneDep, db: DatabaseDep, settings: SettingsDep,
                         if_none_match: IfNoneMatch = None):
     row = await _version_or_404(db, scene.name, version)
     return await _file_response(settings, row, WEIGHTS, "application/octet-stream", if_none_match)
@@ -161,7 +160,7 @@ async def model_weights(version: Version, _: ClientAuth, scene: SceneDep, db: Da
             operation_id="downloadModelOnnx", summary="The ONNX export; ETag = its sha256",
             description="`model.onnx` of one version (client token), what the client runs with ONNX Runtime; "
                         "404 `no_such_file` for a version published without an ONNX export.")
-async def model_onnx(version: Version, _: ClientAuth, scene: SceneDep, db: DatabaseDep, settings: SettingsDep,
+async def model_onnx(version: VersionPath, _: ClientAuth, scene: SceneDep, db: DatabaseDep, settings: SettingsDep,
                      if_none_match: IfNoneMatch = None):
     row = await _version_or_404(db, scene.name, version)
     return await _file_response(settings, row, ONNX, "application/octet-stream", if_none_match)

@@ -63,6 +63,14 @@ def test_dashboard_lists_failed_jobs_with_their_reason(client, db, jpeg):
     assert body["stuck_jobs"] == []
 
 
+def test_a_job_id_past_the_database_integer_is_422_not_500(client):
+    """Found by the longer fuzz run (CONDO_FUZZ_EXAMPLES=300): SQLite cannot bind 2**69 (OverflowError)."""
+    r = client.post("/v1/admin/jobs/546454466316407341056/retry", headers=ADMIN_AUTH)
+    assert r.status_code == 422 and r.json()["error"] == "invalid_request", r.text
+    r = client.post(f"/v1/admin/scenes/lab/models/{2**63}/promote", headers=ADMIN_AUTH)
+    assert r.status_code == 422 and r.json()["error"] == "invalid_request", r.text
+
+
 def test_retry_requeues_a_failed_job(client, db, jpeg):
     job_id = _fail_a_label_job(db, client, jpeg)
     r = client.post(f"/v1/admin/jobs/{job_id}/retry", headers=ADMIN_AUTH)

@@ -72,6 +72,8 @@ def test_unknown_version_and_bad_number(client, publish):
     assert r.status_code == 404 and r.json()["error"] == "unknown_version"
     r = client.get("/v1/scenes/lab/models/seven/weights", headers=client_auth())
     assert r.status_code == 422 and r.json()["error"] == "invalid_request"
+    r = client.get(f"/v1/scenes/lab/models/{2**63}", headers=client_auth())  # past any database integer
+    assert r.status_code == 422 and r.json()["error"] == "invalid_request"
     assert client.get("/v1/scenes/nowhere/models/latest", headers=client_auth()).status_code == 404
 
 
