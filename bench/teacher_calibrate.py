@@ -27,7 +27,7 @@ CACHE_FORMAT = {"format": "condo-teacher-calibration", "version": 3}
 RECORD_GATE = {"min_keypoints": 1, "min_retrieval_matches": 0, "min_matches": 4, "min_inliers": 0,
                "min_inlier_ratio": 0.0, "max_position_std_m": None, "max_reprojection_px": None,
                "max_candidate_spread_m": 1e9, "refine_required": False, "max_refine_shift_m": None,
-               "max_refine_position_std_m": None}
+               "max_refine_position_std_m": None, "max_refine_candidate_spread_m": None}
 # One score each, oriented so that higher means "more likely right"; None (not computed) scores lowest.
 SCORES = {
     "inliers": lambda e: e.num_inliers,
@@ -37,6 +37,8 @@ SCORES = {
     "-candidate_spread_m": lambda e: None if e.candidate_spread_m is None else -e.candidate_spread_m,
     "-refine_shift_m": lambda e: None if e.refine_shift_m is None else -e.refine_shift_m,
     "-refine_position_std_m": lambda e: None if e.refine_position_std_m is None else -e.refine_position_std_m,
+    "-refine_candidate_spread_m": lambda e: None if e.refine_candidate_spread_m is None else
+    -e.refine_candidate_spread_m,
 }
 EVIDENCE_KEYS = tuple(Evidence.__dataclass_fields__)
 
@@ -79,8 +81,11 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
     from server.teacher import hloc
 
     conf = dict(conf or {})
+    gate = dict(RECORD_GATE)
+    if conf.get("gate", {}).get("max_refine_candidate_spread_m") is not None:  # candidate H: computed, never failing
+        gate["max_refine_candidate_spread_m"] = 1e9
     # The effective conf, defaults included (as JSON reads it back): a changed default measures again.
-    query = json.loads(json.dumps(hloc.merge_conf({**conf, "gate": RECORD_GATE})))
+    query = json.loads(json.dumps(hloc.merge_conf({**conf, "gate": gate})))
     base = {**CACHE_FORMAT, "map": _digest(map_file), "resolution": [width, height], "query": query}
     by_condition = {}
     for scan in scans:
@@ -89,13 +94,12 @@ def record(scene_map, map_file: Path, scans, every: int, intrinsics, width: int,
         path = cache_dir / f"{scan.name.replace('/', '_')}.json"
 
         def run(f=frames, s=scan.name):
-            return measure(scene_map, f, intrinsics, width, height, _report(progress, s), gate=RECORD_GATE,
-                           conf=conf)
+            return measure(scene_map, f, intrinsics, width, height, _report(progress, s), gate=gate, conf=conf)
 
         by_condition[f"{scan.name}: {scan.description}"] = cached_rows(path, header, run, refresh)
     header = {**base, "negatives": negatives}
     negative_rows = cached_rows(cache_dir / f"negatives-{negatives}.json", header, lambda: measure_negatives(
-        scene_map, negative_images(negatives), intrinsics, _report(progress, "negatives"), gate=RECORD_GATE,
+        scene_map, negative_images(negatives), intrinsics, _report(progress, "negatives"), gate=gate,
         conf=conf), refresh)
     return by_condition, negative_rows
 

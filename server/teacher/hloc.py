@@ -138,17 +138,14 @@ def _fill(evidence: label_quality.Evidence, result: dict, keypoints: np.ndarray,
     return cam_from_world, covariance
 
 
-def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_world, covariance, camera,
-            intrinsics: Intrinsics, px: float, conf: dict, evidence: label_quality.Evidence):
-    """Passes of guided matching against ``scene_map.refine``, each from the pose so far; a pass with fewer than
-    ``min_inliers`` distinct inliers leaves the pose as it was. Sets ``refine_inliers``, ``refine_shift_m`` and
-    ``refine_position_std_m``."""
-    rconf, second = conf["refine"], scene_map.refine
-    query = refine.query_features(second, image, rconf)
-    names = [scene_map.names[i] for i in ranked]
-    start = Pose.from_colmap(cam_from_world).t
-    evidence.refine_inliers = 0
+def _guided_passes(second: SceneMap, query: features.Features, names: list[str], cam_from_world, camera,
+                   intrinsics: Intrinsics, px: float, conf: dict):
+    """The refinement's passes of guided matching, each from the pose so far; a pass with fewer than
+    ``min_inliers`` distinct inliers ends them. Returns (cam_from_world, covariance, inliers of the last pass
+    that reached ``min_inliers``; None when none did: the pose and covariance are then the ones given)."""
+    rconf = conf["refine"]
     radii = rconf["radius_px"] if isinstance(rconf["radius_px"], list | tuple) else [rconf["radius_px"]]
+    covariance, found = None, None
     for radius in radii:
         m = refine.guided_matches(second, query, names, cam_from_world.matrix(), intrinsics.K(), radius, rconf)
         result = _pnp(m.keypoints, m.points3d, camera, conf, px, True) if len(m.keypoints) >= 4 else None
@@ -157,12 +154,51 @@ def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_
         inliers = len(np.unique(m.query_ids[np.asarray(result["inlier_mask"], bool)]))
         if inliers < rconf["min_inliers"]:
             break
-        evidence.refine_inliers = int(inliers)
-        cam_from_world = result["cam_from_world"]
+        found, cam_from_world = int(inliers), result["cam_from_world"]
         covariance = np.asarray(result["covariance"]) if result.get("covariance") is not None else None
-        evidence.refine_shift_m = float(np.linalg.norm(Pose.from_colmap(cam_from_world).t - start))
-        evidence.refine_position_std_m = label_quality.position_std(covariance, cam_from_world.rotation.matrix())
-    return cam_from_world, covariance
+    return cam_from_world, covariance, found
+
+
+def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_world, covariance, camera,
+            intrinsics: Intrinsics, px: float, conf: dict, evidence: label_quality.Evidence,
+            first_passes=()):
+    """Guided passes against ``scene_map.refine`` from the first-pass pose (`_guided_passes`); sets
+    ``refine_inliers``, ``refine_shift_m`` and ``refine_position_std_m``. ``first_passes``: other first-pass
+    poses (one candidate's matches each), refined the same way for ``refine_candidate_spread_m`` (candidate
+    H, docs/teacher.md)."""
+    rconf, second = conf["refine"], scene_map.refine
+    query = refine.query_features(second, image, rconf)
+    names = [scene_map.names[i] for i in ranked]
+    start = Pose.from_colmap(cam_from_world).t
+    refined, refined_covariance, inliers = _guided_passes(second, query, names, cam_from_world, camera, intrinsics,
+                                                          px, conf)
+    evidence.refine_inliers = inliers or 0
+    if inliers is None:
+        return cam_from_world, covariance
+    centre = Pose.from_colmap(refined).t
+    evidence.refine_shift_m = float(np.linalg.norm(centre - start))
+    evidence.refine_position_std_m = label_quality.position_std(refined_covariance, refined.rotation.matrix())
+    for other in first_passes:
+        again, _, found = _guided_passes(second, query, names, other, camera, intrinsics, px, conf)
+        if found is not None:
+            d = float(np.linalg.norm(Pose.from_colmap(again).t - centre))
+            evidence.refine_candidate_spread_m = max(d, evidence.refine_candidate_spread_m or 0.0)
+    return refined, refined_covariance
+
+
+def candidate_first_passes(scene_map: SceneMap, query: features.Features, kept: list[np.ndarray], camera,
+                           conf: dict, px: float, count: int = 2) -> list:
+    """PnP poses (cam_from_world) from the matches of each of the first ``count`` kept candidates alone."""
+    poses = []
+    for m in kept:
+        if len(poses) == count:
+            break
+        if len(m) < conf["min_candidate_matches"]:
+            continue
+        r = _pnp(query.keypoints[m[:, 0]], scene_map.points3d[m[:, 1]], camera, conf, px, False)
+        if r is not None:
+            poses.append(r["cam_from_world"])
+    return poses
 
 
 def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
@@ -204,8 +240,10 @@ def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
                                        scene_map.points3d[pairs[:, 1]], pairs[:, 0], intrinsics, px)
     if conf["refine"]["enabled"] and scene_map.refine is not None:
         t0 = time.perf_counter()
+        others = (candidate_first_passes(scene_map, query, kept, camera, conf, px)
+                  if conf["gate"]["max_refine_candidate_spread_m"] is not None else [])
         cam_from_world, covariance = _refine(scene_map, image, ranked, cam_from_world, covariance, camera,
-                                             intrinsics, px, conf, evidence)
+                                             intrinsics, px, conf, evidence, others)
         timings["refine"] = 1e3 * (time.perf_counter() - t0)
     pose = Pose.from_colmap(cam_from_world)
     if conf["gate"]["max_candidate_spread_m"] is not None:

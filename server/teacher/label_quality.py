@@ -25,6 +25,9 @@ default_conf = {
     "max_refine_shift_m": None,   # the refinement moved the pose farther ("refinement_disagrees")
     "max_refine_position_std_m": None,  # the refined pose's own PnP covariance, as max_position_std_m for the
                                   # first pass; None: not checked ("uncertain_refined_pose")
+    "max_refine_candidate_spread_m": None,  # refinements from single candidates' first passes land farther
+                                  # from the label (candidate H, docs/teacher.md); None: not computed
+                                  # ("refinement_unstable")
 }
 
 @dataclass
@@ -45,6 +48,8 @@ class Evidence:
     refine_shift_m: float | None = None      # distance between the first-pass and the refined pose (None: no
                                              # pass reached the refinement's min_inliers)
     refine_position_std_m: float | None = None  # `position_std` of the refined pose (None: not refined)
+    refine_candidate_spread_m: float | None = None  # largest distance of a refinement from one candidate's own
+                                                    # first pass to the label (None: not computed, or none)
 
 
 def position_std(covariance: np.ndarray | None, cam_from_world_rotation: np.ndarray) -> float | None:
@@ -103,6 +108,10 @@ def judge(evidence: Evidence, conf: dict | None = None) -> str | None:
     limit = conf["max_refine_position_std_m"]
     if limit is not None and evidence.refine_position_std_m is not None and evidence.refine_position_std_m > limit:
         return "uncertain_refined_pose"
+    limit = conf["max_refine_candidate_spread_m"]
+    if (limit is not None and evidence.refine_candidate_spread_m is not None
+            and evidence.refine_candidate_spread_m > limit):
+        return "refinement_unstable"
     return None
 
 

@@ -107,3 +107,35 @@ def test_a_refined_pose_whose_own_covariance_is_too_wide_is_rejected_when_the_ga
     # a map without a second map has no refined pose: the check does not apply
     assert judge(Evidence(**{k: v for k, v in found.items() if not k.startswith("refine")}),
                  {"max_refine_position_std_m": 0.1}) is None
+
+
+# --- candidate H (docs/teacher.md): refinements from the candidates' own first passes -------------------
+
+
+def test_a_label_whose_candidates_refine_elsewhere_is_rejected_when_the_gate_asks():
+    found = dict(num_keypoints=500, best_retrieval_matches=80, num_matches=150, pnp_success=True, num_inliers=60,
+                 inlier_ratio=0.5, refine_inliers=40, refine_shift_m=0.05)
+    assert judge(Evidence(**found, refine_candidate_spread_m=0.5)) is None  # off by default
+    assert judge(Evidence(**found, refine_candidate_spread_m=0.5), {"max_refine_candidate_spread_m": 0.1}) \
+        == "refinement_unstable"
+    assert judge(Evidence(**found, refine_candidate_spread_m=0.05), {"max_refine_candidate_spread_m": 0.1}) is None
+    # no candidate refinement succeeded: no verdict, the other checks decide
+    assert judge(Evidence(**found, refine_candidate_spread_m=None), {"max_refine_candidate_spread_m": 0.1}) is None
+
+
+def test_day_frames_refine_to_the_label_from_every_candidates_first_pass(combined_map, smoke):
+    scene_map = load_map(combined_map)
+    day = [s for s in smoke.by_role("inference") if s.conditions["time"] != "night"][0].frames[::6]
+    for frame in day:
+        plain = hloc.query(scene_map, read(frame), smoke.intrinsics)
+        assert plain.evidence.refine_candidate_spread_m is None  # not computed unless the gate checks it
+        checked = hloc.query(scene_map, read(frame), smoke.intrinsics,
+                             {"gate": {"max_refine_candidate_spread_m": 0.0025 * hloc_extent(scene_map)}})
+        assert checked.reason is None and checked.evidence.refine_candidate_spread_m is not None
+        assert checked.evidence.refine_candidate_spread_m < 0.01  # the same basin: the same pose, to the cm
+        assert np.allclose(checked.pose.t, plain.pose.t)  # the label itself is unchanged
+
+
+def hloc_extent(scene_map) -> float:
+    centres = np.stack([p.t for p in scene_map.poses])
+    return float(np.linalg.norm(centres.max(0) - centres.min(0)))
