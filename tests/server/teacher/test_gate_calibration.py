@@ -50,7 +50,8 @@ def test_every_inference_condition_is_held_out_once(report, smoke):
 def test_pr_curves_are_well_formed_per_condition_and_score(report):
     for by_score in report["pr"].values():
         assert list(by_score) == ["inliers", "inlier_ratio", "-position_std_m", "-reprojection_px",
-                                  "-candidate_spread_m", "-refine_shift_m", "-refine_position_std_m"]
+                                  "-candidate_spread_m", "-refine_shift_m", "-refine_position_std_m",
+                                  "-refine_candidate_spread_m"]
         for curve in by_score.values():
             n = len(curve["thresholds"])
             assert len(curve["precision"]) == len(curve["recall"]) == n
