@@ -97,9 +97,13 @@ def test_a_failed_refinement_is_rejected_and_the_first_pass_evidence_is_gated():
         == "too_few_inliers"
 
 
+# the first pass's evidence of a good label, refined
+REFINED = dict(num_keypoints=500, best_retrieval_matches=80, num_matches=150, pnp_success=True, num_inliers=60,
+               inlier_ratio=0.5, refine_inliers=40, refine_shift_m=0.05)
+
+
 def test_a_refined_pose_whose_own_covariance_is_too_wide_is_rejected_when_the_gate_asks():
-    found = dict(num_keypoints=500, best_retrieval_matches=80, num_matches=150, pnp_success=True, num_inliers=60,
-                 inlier_ratio=0.5, refine_inliers=40, refine_shift_m=0.05)
+    found = REFINED
     assert judge(Evidence(**found, refine_position_std_m=0.2)) is None  # off by default
     assert judge(Evidence(**found, refine_position_std_m=0.2), {"max_refine_position_std_m": 0.1}) \
         == "uncertain_refined_pose"
@@ -113,8 +117,7 @@ def test_a_refined_pose_whose_own_covariance_is_too_wide_is_rejected_when_the_ga
 
 
 def test_a_label_whose_candidates_refine_elsewhere_is_rejected_when_the_gate_asks():
-    found = dict(num_keypoints=500, best_retrieval_matches=80, num_matches=150, pnp_success=True, num_inliers=60,
-                 inlier_ratio=0.5, refine_inliers=40, refine_shift_m=0.05)
+    found = REFINED
     assert judge(Evidence(**found, refine_candidate_spread_m=0.5)) is None  # off by default
     assert judge(Evidence(**found, refine_candidate_spread_m=0.5), {"max_refine_candidate_spread_m": 0.1}) \
         == "refinement_unstable"
