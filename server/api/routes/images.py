@@ -265,15 +265,25 @@ async def upload_image(request: Request):
     blob, answer, failed = stored
     if isinstance(answer, IdempotencyKey):  # the key was in use: its request answers (the blob is left to gc)
         _check_retry(answer, scene, blob.sha256, meta, idempotency_key)
-        return JSONResponse(answer.response, status_code=answer.status_code or 201)
+        return _replay(answer)
     return _accepted(scene, blob, answer, failed)
+
+
+def _refuse_in_flight(previous: IdempotencyKey, key: str) -> None:
+    """409 while the request that holds the key is in flight."""
+    if previous.state == IN_FLIGHT:
+        raise ApiError(409, "idempotency_in_flight", f"a request with Idempotency-Key {key!r} is still being processed")
+
+
+def _replay(previous: IdempotencyKey) -> JSONResponse:
+    """The answer stored on an answered key, for a retry of its request."""
+    return JSONResponse(previous.response, status_code=previous.status_code or 201)
 
 
 def _check_retry(previous: IdempotencyKey, scene: str, sha256_hex: str, meta: ImageMetadata, key: str) -> None:
     """A request whose key has a row: 409 while that request is in flight, 422 if the row answered another
     request; otherwise its answer is this request's answer."""
-    if previous.state == IN_FLIGHT:
-        raise ApiError(409, "idempotency_in_flight", f"a request with Idempotency-Key {key!r} is still being processed")
+    _refuse_in_flight(previous, key)
     if previous.fingerprint != _fingerprint(scene, sha256_hex, meta):
         raise ApiError(422, "idempotency_key_reused", f"Idempotency-Key {key!r} was used for a different request")
 
@@ -296,9 +306,8 @@ async def _upload(request: Request, settings: Settings, writer: group_commit.Gro
         previous = await _write(writer, functools.partial(
             reserve_key, principal=principal, key=idempotency_key, owner=writer.owner,
             lease_s=settings.idempotency_lease_s, stale_s=settings.idempotency_stale_s))
-        if previous is not None and previous.state == IN_FLIGHT:
-            raise ApiError(409, "idempotency_in_flight",
-                           f"a request with Idempotency-Key {idempotency_key!r} is still being processed")
+        if previous is not None:
+            _refuse_in_flight(previous, idempotency_key)
     reserved = idempotency_key is not None and previous is None
     if reserved:
         writer.hold(principal, idempotency_key)
@@ -315,7 +324,7 @@ async def _upload(request: Request, settings: Settings, writer: group_commit.Gro
             stored_as = imagecheck.sniff(data)  # the stored blob's type (the declared one is not fingerprinted)
             if (previous.status_code or 201) == 201 and stored_as is not None:  # a 503 below may have preceded
                 await _in_thread(_ensure_blob, settings, blob_relpath(sha, stored_as), data)
-            return JSONResponse(previous.response, status_code=previous.status_code or 201)
+            return _replay(previous)
         info = _inspect(settings, data, declared)
         blob, answer, failed = await _in_thread(_store_upload, settings, writer, scene, data, info, meta,
                                                 (principal, idempotency_key) if reserved else None)
