@@ -109,16 +109,25 @@ def candidate_spread(scene_map: SceneMap, query: features.Features, kept: list[n
                      px: float, centre: np.ndarray) -> float | None:
     """Largest distance (m) between the pose and the poses PnP finds from each kept candidate's matches alone:
     independent views of one place agree; a pose held up by one wrong candidate does not."""
-    spread = None
+    poses = candidate_first_passes(scene_map, query, kept, camera, conf, px)
+    distances = [float(np.linalg.norm(Pose.from_colmap(p).t - centre)) for p in poses]
+    return max(distances) if distances else None
+
+
+def candidate_first_passes(scene_map: SceneMap, query: features.Features, kept: list[np.ndarray], camera,
+                           conf: dict, px: float, count: int | None = None) -> list:
+    """PnP poses (cam_from_world) from the matches of each kept candidate alone (the first ``count`` found;
+    None: all), skipping candidates with fewer than ``min_candidate_matches``."""
+    poses = []
     for m in kept:
+        if count is not None and len(poses) == count:
+            break
         if len(m) < conf["min_candidate_matches"]:
             continue
         r = _pnp(query.keypoints[m[:, 0]], scene_map.points3d[m[:, 1]], camera, conf, px, False)
-        if r is None:
-            continue
-        d = float(np.linalg.norm(Pose.from_colmap(r["cam_from_world"]).t - centre))
-        spread = d if spread is None else max(spread, d)
-    return spread
+        if r is not None:
+            poses.append(r["cam_from_world"])
+    return poses
 
 
 def _fill(evidence: label_quality.Evidence, result: dict, keypoints: np.ndarray, points3d: np.ndarray,
@@ -186,21 +195,6 @@ def _refine(scene_map: SceneMap, image: np.ndarray, ranked: list[int], cam_from_
     return refined, refined_covariance
 
 
-def candidate_first_passes(scene_map: SceneMap, query: features.Features, kept: list[np.ndarray], camera,
-                           conf: dict, px: float, count: int = 2) -> list:
-    """PnP poses (cam_from_world) from the matches of each of the first ``count`` kept candidates alone."""
-    poses = []
-    for m in kept:
-        if len(poses) == count:
-            break
-        if len(m) < conf["min_candidate_matches"]:
-            continue
-        r = _pnp(query.keypoints[m[:, 0]], scene_map.points3d[m[:, 1]], camera, conf, px, False)
-        if r is not None:
-            poses.append(r["cam_from_world"])
-    return poses
-
-
 def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
              conf: dict | None = None) -> Localization:
     conf = merge_conf(conf)
@@ -240,7 +234,7 @@ def query(scene_map: SceneMap, image_bgr: np.ndarray, intrinsics: Intrinsics,
                                        scene_map.points3d[pairs[:, 1]], pairs[:, 0], intrinsics, px)
     if conf["refine"]["enabled"] and scene_map.refine is not None:
         t0 = time.perf_counter()
-        others = (candidate_first_passes(scene_map, query, kept, camera, conf, px)
+        others = (candidate_first_passes(scene_map, query, kept, camera, conf, px, count=2)
                   if conf["gate"]["max_refine_candidate_spread_m"] is not None else [])
         cam_from_world, covariance = _refine(scene_map, image, ranked, cam_from_world, covariance, camera,
                                              intrinsics, px, conf, evidence, others)
