@@ -133,12 +133,8 @@ def test_day_frames_refine_to_the_label_from_every_candidates_first_pass(combine
         plain = hloc.query(scene_map, read(frame), smoke.intrinsics)
         assert plain.evidence.refine_candidate_spread_m is None  # not computed unless the gate checks it
         checked = hloc.query(scene_map, read(frame), smoke.intrinsics,
-                             {"gate": {"max_refine_candidate_spread_m": 0.0025 * hloc_extent(scene_map)}})
+                             {"gate": {"max_refine_candidate_spread_m": 0.0025 * smoke.scene_extent_m[frame.scene]}})
         assert checked.reason is None and checked.evidence.refine_candidate_spread_m is not None
         assert checked.evidence.refine_candidate_spread_m < 0.01  # the same basin: the same pose, to the cm
         assert np.allclose(checked.pose.t, plain.pose.t)  # the label itself is unchanged
 
-
-def hloc_extent(scene_map) -> float:
-    centres = np.stack([p.t for p in scene_map.poses])
-    return float(np.linalg.norm(centres.max(0) - centres.min(0)))
